@@ -1,0 +1,188 @@
+"""Typed configuration of the registration pipeline.
+
+Every default lives here and only here. Distances that scale with the voxel size are stored as
+factors (multiples of ``VoxelConfig.voxel_size``) so that changing the voxel size keeps a preset
+consistent; the ``*_distance`` properties of :class:`RegistrationConfig` return metres.
+
+Presets (../shared/DESIGN.md section 3):
+- ``indoor``: 3DMatch-like depth fragments, voxel 0.025 m, RANSAC distance 1.5 x voxel, ransac_n 3.
+- ``outdoor``: KITTI-like LiDAR scans, voxel 0.3 m, RANSAC distance 1.0 x voxel, ransac_n 4.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+DescriptorName = Literal["dbenet", "fpfh"]
+RefineMethod = Literal["none", "point_to_plane"]
+
+
+@dataclass
+class VoxelConfig:
+    """Input conditioning: voxel size and range / size limits, all in metres."""
+
+    voxel_size: float = 0.025
+    min_range: float = 0.0
+    max_range: float = math.inf
+    max_points: int | None = None
+
+
+@dataclass
+class DescriptorConfig:
+    """Which descriptor to compute and with what model.
+
+    ``model`` is a shipped model name (``indoor``, ``outdoor``) or a checkpoint path; it is used by
+    the ``dbenet`` descriptor only. FPFH radii are multiples of the voxel size.
+    """
+
+    name: DescriptorName = "dbenet"
+    model: str = "indoor"
+    device: str = "cpu"
+    fpfh_normal_radius_factor: float = 2.0
+    fpfh_feature_radius_factor: float = 5.0
+    fpfh_max_nn_normal: int = 30
+    fpfh_max_nn_feature: int = 100
+
+
+@dataclass
+class MatchConfig:
+    """Feature matching: mutual nearest neighbours, optional random keypoint sampling."""
+
+    mutual: bool = True
+    num_keypoints: int | None = None
+    seed: int = 0
+
+
+@dataclass
+class RansacConfig:
+    """Correspondence RANSAC (Open3D >= 0.12 signature).
+
+    ``distance_factor`` x voxel is the inlier distance in metres. ``time_budget_s`` bounds the
+    wall time of the estimation (checked between RANSAC rounds).
+    """
+
+    distance_factor: float = 1.5
+    ransac_n: int = 3
+    max_iterations: int = 100_000
+    confidence: float = 0.999
+    time_budget_s: float = 5.0
+    edge_length_threshold: float = 0.9
+    seed: int = 0
+
+
+@dataclass
+class RefineConfig:
+    """Optional ICP refinement after RANSAC; ``distance_factor`` x voxel in metres."""
+
+    method: RefineMethod = "none"
+    distance_factor: float = 1.0
+    max_iterations: int = 30
+    normal_radius_factor: float = 2.0
+
+
+@dataclass
+class GateConfig:
+    """Acceptance gates; a registration failing any of them is not accepted.
+
+    ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
+    motion (sequential mode) or to identity when no prior is given.
+    """
+
+    min_inliers: int = 30
+    min_fitness: float = 0.05
+    max_inlier_rmse_factor: float = 1.5
+    max_translation: float = math.inf
+    max_rotation_deg: float = math.inf
+
+
+@dataclass
+class RegistrationConfig:
+    """The whole pipeline: voxel -> descriptors -> matching -> RANSAC -> refinement -> gates."""
+
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    gates: GateConfig = field(default_factory=GateConfig)
+
+    @property
+    def voxel_size(self) -> float:
+        return self.voxel.voxel_size
+
+    @property
+    def ransac_distance(self) -> float:
+        """RANSAC inlier distance in metres."""
+        return self.ransac.distance_factor * self.voxel.voxel_size
+
+    @property
+    def refine_distance(self) -> float:
+        """ICP correspondence distance in metres."""
+        return self.refine.distance_factor * self.voxel.voxel_size
+
+    @property
+    def max_inlier_rmse(self) -> float:
+        """Largest accepted inlier RMSE in metres."""
+        return self.gates.max_inlier_rmse_factor * self.voxel.voxel_size
+
+    def replace(self, **sections: Any) -> "RegistrationConfig":
+        """Return a copy with whole sections replaced, e.g. ``cfg.replace(voxel=VoxelConfig(0.05))``."""
+        return dataclasses.replace(self, **sections)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "RegistrationConfig":
+        """Build from a nested dict (e.g. parsed YAML); unknown keys raise ``ValueError``."""
+        kinds = {f.name: f.default_factory for f in dataclasses.fields(cls)}  # type: ignore[misc]
+        sections = {}
+        for name, values in data.items():
+            if name not in kinds:
+                raise ValueError(f"unknown configuration section {name!r}; expected one of {sorted(kinds)}")
+            section_cls = type(kinds[name]())
+            known = {f.name for f in dataclasses.fields(section_cls)}
+            unknown = set(values) - known
+            if unknown:
+                raise ValueError(f"unknown keys in section {name!r}: {sorted(unknown)}")
+            sections[name] = section_cls(**values)
+        return cls(**sections)
+
+
+def indoor() -> RegistrationConfig:
+    """Preset for 3DMatch-like indoor fragments (voxel 0.025 m)."""
+    return RegistrationConfig(
+        voxel=VoxelConfig(voxel_size=0.025),
+        descriptor=DescriptorConfig(model="indoor"),
+        ransac=RansacConfig(distance_factor=1.5, ransac_n=3),
+    )
+
+
+def outdoor() -> RegistrationConfig:
+    """Preset for KITTI-like LiDAR scans (voxel 0.3 m)."""
+    return RegistrationConfig(
+        voxel=VoxelConfig(voxel_size=0.3, min_range=2.0, max_range=80.0),
+        descriptor=DescriptorConfig(model="outdoor"),
+        ransac=RansacConfig(distance_factor=1.0, ransac_n=4),
+    )
+
+
+PRESETS = {"indoor": indoor, "outdoor": outdoor}
+
+
+def preset(name: str) -> RegistrationConfig:
+    """Return a fresh copy of the named preset (``indoor`` or ``outdoor``)."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+
+
+def with_voxel_size(config: RegistrationConfig, voxel_size: float) -> RegistrationConfig:
+    """Copy of ``config`` at another voxel size (metres); voxel-relative distances follow."""
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    return config.replace(voxel=dataclasses.replace(config.voxel, voxel_size=float(voxel_size)))

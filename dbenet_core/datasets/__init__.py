@@ -1,0 +1,1 @@
+"""Data set readers and writers (KITTI odometry layout, training pairs); no ROS imports."""

@@ -1,0 +1,111 @@
+"""kitti2bag: a KITTI odometry sequence folder -> a rosbag2 bag (mcap or sqlite3, version 9).
+
+Topics (all stamps = sequence start time + times.txt, header stamp = bag time):
+
+- ``/kitti/velo/pointcloud`` sensor_msgs/PointCloud2, frame ``velo_link``, fields x, y, z, i
+  (float32, point_step 16): the .bin scan unchanged, point for point;
+- ``/kitti/ground_truth/pose`` geometry_msgs/PoseStamped and ``/kitti/ground_truth/odometry``
+  nav_msgs/Odometry (frame ``world``, child ``velo_link``, zero covariance: ground truth), when
+  poses exist. KITTI poses are cam0 poses P_i; the velodyne pose written is
+  ``inv(Tr) @ P_i @ Tr`` with ``Tr`` = calib "Tr" (velodyne -> cam0), so ``world`` is the
+  velodyne frame of the first scan;
+- ``/tf_static`` velo_link -> cam0 (inv(Tr)), offered transient-local, once at the first stamp.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from dbenet_core.datasets.kitti import KittiError, KittiSequence
+from msg_tools.bags import STORAGE_PLUGINS, BagError, BagWriter
+from msg_tools.messages import NANOSECONDS_PER_SECOND, MessageError
+from msg_tools.pointcloud2 import encode_pointcloud2
+from msg_tools.poses import odometry, pose_stamped, tf_message, transform_stamped
+
+POINTCLOUD_TOPIC = "/kitti/velo/pointcloud"
+POSE_TOPIC = "/kitti/ground_truth/pose"
+ODOMETRY_TOPIC = "/kitti/ground_truth/odometry"
+TF_STATIC_TOPIC = "/tf_static"
+VELO_FRAME = "velo_link"
+CAMERA_FRAME = "cam0"
+WORLD_FRAME = "world"
+
+
+def convert(
+    sequence: KittiSequence, output_bag: Path | str, storage: str = "mcap", start_time_s: float = 0.0
+) -> int:
+    """Write ``sequence`` to a new bag at ``output_bag``; returns the number of scans written."""
+    stamps_ns = np.round((start_time_s + sequence.times) * NANOSECONDS_PER_SECOND).astype(np.int64)
+    poses_velo = sequence.poses_velo
+    with BagWriter(output_bag, storage=storage) as bag:
+        store = bag.typestore
+        calibration = transform_stamped(
+            np.linalg.inv(sequence.Tr),
+            stamp_ns=int(stamps_ns[0]),
+            frame_id=VELO_FRAME,
+            child_frame_id=CAMERA_FRAME,
+            flavour=store,
+        )
+        bag.write(TF_STATIC_TOPIC, tf_message([calibration], flavour=store), int(stamps_ns[0]))
+        for index in tqdm(range(len(sequence)), desc="kitti2bag", unit="scan"):
+            stamp_ns = int(stamps_ns[index])
+            scan = sequence.scan(index)
+            cloud = encode_pointcloud2(
+                scan[:, :3], stamp_ns=stamp_ns, frame_id=VELO_FRAME, extra_fields={"i": scan[:, 3]}, flavour=store
+            )
+            bag.write(POINTCLOUD_TOPIC, cloud, stamp_ns)
+            if poses_velo is None:
+                continue
+            pose = poses_velo[index]
+            bag.write(POSE_TOPIC, pose_stamped(pose, stamp_ns=stamp_ns, frame_id=WORLD_FRAME, flavour=store), stamp_ns)
+            ground_truth = odometry(
+                pose,
+                np.zeros((6, 6)),
+                stamp_ns=stamp_ns,
+                frame_id=WORLD_FRAME,
+                child_frame_id=VELO_FRAME,
+                flavour=store,
+            )
+            bag.write(ODOMETRY_TOPIC, ground_truth, stamp_ns)
+    return len(sequence)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="kitti2bag", description=__doc__.split("\n\n")[0])
+    parser.add_argument("sequence_dir", type=Path, help="KITTI sequence folder (velodyne/, times.txt, calib.txt)")
+    parser.add_argument("output_bag", type=Path, help="rosbag2 directory to create (must not exist)")
+    parser.add_argument("--storage", choices=sorted(STORAGE_PLUGINS), default="mcap", help="storage plugin")
+    parser.add_argument(
+        "--poses", type=Path, default=None, help="KITTI pose file (default: ../../poses/<seq>.txt when present)"
+    )
+    parser.add_argument(
+        "--start-time", type=float, default=0.0, help="seconds added to times.txt for the stamps (default 0)"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line entry point; returns the exit status (0 on success, 1 on bad input)."""
+    args = _parser().parse_args(argv)
+    if not args.start_time >= 0:
+        print(f"kitti2bag: error: --start-time must be non-negative, got {args.start_time}", file=sys.stderr)
+        return 1
+    try:
+        sequence = KittiSequence.from_dir(args.sequence_dir, args.poses)
+        count = convert(sequence, args.output_bag, storage=args.storage, start_time_s=args.start_time)
+    except (KittiError, BagError, MessageError) as err:
+        print(f"kitti2bag: error: {err}", file=sys.stderr)
+        return 1
+    poses = "with" if sequence.poses_camera is not None else "without"
+    print(f"kitti2bag: wrote {count} scans {poses} ground-truth poses to {args.output_bag} ({args.storage})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""Synthetic scenes and sensors (dbenet_core.synthetic): exact ground truth, determinism, layouts.
+
+Sizes are small (coarse LiDAR columns, strided depth pixels, few frames) so the module runs in seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from dbenet_core.datasets.kitti import KittiSequence
+from dbenet_core.datasets.threedmatch import ThreeDMatchTest, read_gt_info
+from dbenet_core.datasets.training_pairs import threedmatch_records
+from dbenet_core.geometry import invert_transform, make_transform, transform_points
+from dbenet_core.io import read_points
+from dbenet_core.synthetic import (
+    DepthCamera,
+    SyntheticError,
+    fragment_pairs,
+    generate_drive,
+    generate_indoor_fragments,
+    generate_indoor_scene,
+    overlap_ratio,
+    write_kitti_sequence,
+    write_threedmatch_test,
+    write_threedmatch_train,
+)
+from dbenet_core.synthetic import cli
+from dbenet_core.synthetic.fragments import voxel_average
+from dbenet_core.synthetic.sensors import Raycaster
+from dbenet_core.synthetic.writers import information_matrix
+
+DRIVE_OPTIONS = {"azimuth_resolution_deg": 0.72}  # 500 columns x 64 beams
+INDOOR_OPTIONS = {"frames_per_fragment": 3, "stride": 8, "yaw_per_fragment_deg": 30.0}  # 80 x 60 rays per frame
+RANGE_NOISE = 0.02  # the LiDAR's default range noise (m)
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return generate_drive(3, seed=1, **DRIVE_OPTIONS)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return generate_indoor_scene("synth-test-room", 5, seed=0, **INDOOR_OPTIONS)
+
+
+def world_distances(mesh, points: np.ndarray, T_world_sensor: np.ndarray) -> np.ndarray:
+    return mesh.distance_to(transform_points(points[:, :3], T_world_sensor))
+
+
+def test_scans_overlay_the_street_mesh_within_the_range_noise(drive) -> None:
+    for scan, T_world_sensor in zip(drive.scans, drive.poses):
+        distances = world_distances(drive.mesh, scan, T_world_sensor)
+        assert np.median(distances) < RANGE_NOISE
+        assert np.percentile(distances, 99) < 4 * RANGE_NOISE
+    shifted = drive.poses[0] @ make_transform(np.eye(3), [0.0, 0.0, 0.15])
+    assert np.median(world_distances(drive.mesh, drive.scans[0], shifted)) > 2 * RANGE_NOISE
+
+
+def test_drive_is_a_smooth_ten_hertz_trajectory_with_kitti_like_scans(drive) -> None:
+    np.testing.assert_allclose(np.diff(drive.times), 0.1)
+    steps = np.linalg.norm(np.diff(drive.poses[:, :3, 3], axis=0), axis=1)
+    assert np.all((steps > 0.85) & (steps < 1.15))  # about 10 m/s
+    turn = [np.degrees(Rotation.from_matrix(invert_transform(a)[:3, :3] @ b[:3, :3]).magnitude())
+            for a, b in zip(drive.poses[:-1], drive.poses[1:])]
+    assert max(turn) < 3.0
+    for scan in drive.scans:
+        assert scan.dtype == np.float32 and scan.shape[1] == 4
+        assert len(scan) > 0.5 * 64 * 500
+        assert scan[:, 3].min() >= 0.0 and scan[:, 3].max() <= 1.0 and np.ptp(scan[:, 3]) > 0.3
+        elevation = np.degrees(np.arctan2(scan[:, 2], np.linalg.norm(scan[:, :2], axis=1)))
+        assert elevation.min() > -25.5 and elevation.max() < 2.5
+        assert np.linalg.norm(scan[:, :3], axis=1).max() <= 100.0 + 5 * RANGE_NOISE
+
+
+def test_drive_is_deterministic_in_its_seed(drive) -> None:
+    again = generate_drive(3, seed=1, **DRIVE_OPTIONS)
+    np.testing.assert_array_equal(again.poses, drive.poses)
+    for a, b in zip(again.scans, drive.scans):
+        np.testing.assert_array_equal(a, b)
+    other = generate_drive(3, seed=2, **DRIVE_OPTIONS)
+    assert not np.allclose(other.poses[-1], drive.poses[-1])
+    assert len(other.mesh.triangles) != len(drive.mesh.triangles)
+
+
+def test_kitti_sequence_reads_back_with_the_relative_poses(drive, tmp_path: Path) -> None:
+    write_kitti_sequence(drive, tmp_path, "07")
+    sequence = KittiSequence.load(tmp_path, "07")
+    assert len(sequence) == len(drive.scans)
+    for index, scan in enumerate(drive.scans):
+        np.testing.assert_array_equal(sequence.scan(index), scan)
+    np.testing.assert_allclose(sequence.times, drive.times)
+    expected = invert_transform(drive.poses[0]) @ drive.poses
+    np.testing.assert_allclose(sequence.poses_velo, expected, atol=1e-9)
+    # The stored poses are KITTI camera-0 poses, not the velodyne poses themselves.
+    assert not np.allclose(sequence.poses_camera, expected)
+
+
+def test_fragments_overlay_the_room_mesh_within_the_depth_noise(room) -> None:
+    camera = DepthCamera()
+    for fragment in room.fragments:
+        distances = world_distances(room.mesh, fragment.points, fragment.pose)
+        assert np.median(distances) < camera.depth_sigma(2.0)
+        assert np.percentile(distances, 99) < 3 * camera.depth_sigma(camera.max_depth)
+        assert np.linalg.norm(fragment.points, axis=1).max() < 2.0 * camera.max_depth
+    tilted = room.fragments[0].pose @ make_transform(Rotation.from_euler("y", 3, degrees=True).as_matrix(), [0, 0, 0])
+    assert np.median(world_distances(room.mesh, room.fragments[0].points, tilted)) > 3 * camera.depth_sigma(2.0)
+
+
+def test_depth_noise_grows_with_range(room) -> None:
+    camera = DepthCamera(stride=4, dropout=0.0)
+    points, colors = camera.capture(Raycaster(room.mesh), room.fragments[0].pose, np.random.default_rng(0))
+    assert len(points) == len(colors) > 0.5 * 160 * 120
+    distances = world_distances(room.mesh, points, room.fragments[0].pose)
+    near, far = distances[points[:, 2] < 1.5], distances[points[:, 2] > 3.0]
+    assert len(near) > 100 and len(far) > 100
+    assert np.median(far) > 2 * np.median(near)
+    assert points[:, 2].min() >= camera.min_depth - 0.05 and points[:, 2].max() <= camera.max_depth + 0.15
+
+
+def test_indoor_fragments_are_deterministic_in_their_seed() -> None:
+    first = generate_indoor_fragments(1, 2, seed=5, **INDOOR_OPTIONS)
+    again = generate_indoor_fragments(1, 2, seed=5, **INDOOR_OPTIONS)
+    other = generate_indoor_fragments(1, 2, seed=6, **INDOOR_OPTIONS)
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.pose, b.pose)
+    assert not np.allclose(first[0].pose, other[0].pose)
+    assert first[0].scene != other[0].scene
+
+
+def test_overlap_ratio_counts_points_within_the_radius() -> None:
+    grid = np.stack(np.meshgrid(np.arange(10), np.arange(10), [0.0]), -1).reshape(-1, 3) * 0.1
+    shift = make_transform(np.eye(3), [0.5, 0.0, 0.0])  # half of b's columns land on a
+    assert overlap_ratio(grid, grid, np.eye(4), 0.01) == 1.0
+    assert overlap_ratio(grid, grid, shift, 0.01) == pytest.approx(0.5)
+    with pytest.raises(SyntheticError, match=r"\[N, 3\]"):
+        overlap_ratio(grid[:, :2], grid, np.eye(4), 0.01)
+
+
+def full_overlap(points_i: np.ndarray, points_j: np.ndarray, T_i_j: np.ndarray, radius: float) -> float:
+    distances, _ = cKDTree(points_i).query(transform_points(points_j, T_i_j), distance_upper_bound=radius)
+    return float(np.mean(np.isfinite(distances)))
+
+
+@pytest.mark.parametrize("benchmark, low, high", [("3DMatch", 0.30, 1.0), ("3DLoMatch", 0.10, 0.30)])
+def test_threedmatch_test_layout_reads_back_with_pairs_in_the_overlap_range(room, tmp_path, benchmark, low, high):
+    written = write_threedmatch_test(room.fragments, tmp_path, benchmark)
+    assert written
+    test_set = ThreeDMatchTest(tmp_path, benchmark)
+    assert test_set.scenes == [room.name]
+    poses = {fragment.index: fragment.pose for fragment in room.fragments}
+    for pair in test_set.pairs(room.name):
+        assert pair.num_fragments == len(room.fragments)
+        np.testing.assert_allclose(pair.transformation, invert_transform(poses[pair.i]) @ poses[pair.j], atol=1e-6)
+        points_i = test_set.fragment(room.name, pair.i)
+        points_j = read_points(tmp_path / "fragments" / room.name / f"cloud_bin_{pair.j}.ply")
+        assert low - 0.05 < full_overlap(points_i, points_j, pair.transformation, 0.0375) <= high + 0.05
+        info = pair.information
+        np.testing.assert_allclose(info, info.T)
+        np.testing.assert_allclose(np.diag(info)[:3], info[0, 0])
+
+
+def test_gt_info_gives_the_mean_squared_displacement_of_the_overlap(room, tmp_path) -> None:
+    pair = write_threedmatch_test(room.fragments, tmp_path, "3DMatch")[0]
+    fragments = {fragment.index: fragment for fragment in room.fragments}
+    points_i = voxel_average(fragments[pair.i].points, 0.025)[0].astype(np.float64)
+    points_j = transform_points(voxel_average(fragments[pair.j].points, 0.025)[0].astype(np.float64), pair.transformation)
+    distances, _ = cKDTree(points_j).query(points_i, distance_upper_bound=0.0375)
+    overlapping = points_i[np.isfinite(distances)]
+    assert pair.information[0, 0] == len(overlapping)
+    t, w = np.array([0.03, -0.02, 0.01]), np.radians([0.8, -0.5, 0.3])
+    displacement = t + np.cross(w, overlapping)
+    error = np.concatenate([t, w])
+    predicted = error @ pair.information @ error / pair.information[0, 0]
+    assert predicted == pytest.approx(np.mean(np.sum(displacement**2, axis=1)), rel=1e-6)
+
+
+def test_information_matrix_matches_the_official_3dmatch_gt_info(shared_data) -> None:
+    folder = shared_data / "3dmatch" / "redkitchen_0_5"
+    official = read_gt_info(shared_data / "3dmatch/benchmarks/3DMatch/7-scenes-redkitchen/gt.info")[(0, 5)]
+    ours = information_matrix(np.load(folder / "cloud_bin_0.npy"), np.load(folder / "cloud_bin_5.npy"),
+                              np.loadtxt(folder / "gt_T_5_to_0.txt"), 0.0375)
+    # The official matrix comes from the raw fragments; ours from the 2.5 cm copies: same structure and signs.
+    np.testing.assert_allclose(ours / ours[0, 0], official / official[0, 0], rtol=0.2, atol=0.05)
+
+
+def test_threedmatch_train_layout_feeds_the_training_pair_reader(room, tmp_path) -> None:
+    pairs = write_threedmatch_train(room.fragments, tmp_path)
+    assert any(p.overlap >= 0.30 for p in pairs) and any(p.overlap < 0.30 for p in pairs)
+    for fragment in room.fragments:
+        stored = np.load(tmp_path / f"{room.name}@seq-01_{fragment.index:03d}.npz")
+        np.testing.assert_allclose(stored["pcd"], transform_points(fragment.points, fragment.pose), atol=1e-5)
+        assert stored["color"].shape == stored["pcd"].shape
+    lists = {thr: (tmp_path / f"{room.name}-{thr}.txt").read_text().splitlines() for thr in ("0.30", "0.10")}
+    assert set(lists["0.30"]) < set(lists["0.10"])
+    for threshold, lines in lists.items():
+        assert all(float(line.split()[2]) >= float(threshold) for line in lines)
+    assert len(threedmatch_records(tmp_path, 0.30)) == len(lists["0.30"])
+
+
+def test_generators_reject_bad_input_with_a_clear_error(room, tmp_path) -> None:
+    with pytest.raises(SyntheticError, match="num_scans"):
+        generate_drive(0)
+    with pytest.raises(SyntheticError, match="wheels"):
+        generate_drive(2, wheels=4)
+    with pytest.raises(SyntheticError, match="seed"):
+        generate_indoor_fragments(1, 2, seed=-1)
+    with pytest.raises(SyntheticError, match="benchmark"):
+        write_threedmatch_test(room.fragments, tmp_path, "3DFoo")
+    with pytest.raises(SyntheticError, match="no fragments"):
+        write_threedmatch_train([], tmp_path)
+    assert fragment_pairs(room.fragments[:1]) == []
+
+
+def run_cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    return cli.main(parser.parse_args(argv))
+
+
+def test_cli_writes_a_kitti_sequence_and_reports_bad_input(tmp_path, capsys) -> None:
+    preview = tmp_path / "scan.png"
+    status = run_cli(["outdoor", "--out", str(tmp_path), "--scans", "2", "--azimuth-resolution", "1.0",
+                      "--preview", str(preview)])
+    assert status == 0
+    assert len(KittiSequence.load(tmp_path, "00")) == 2
+    assert preview.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert run_cli(["outdoor", "--out", str(tmp_path), "--scans", "2"]) == 2
+    assert "already holds scans" in capsys.readouterr().err
+    indoor = tmp_path / "indoor"
+    assert run_cli(["indoor", "--out", str(indoor), "--fragments", "3", "--frames", "2", "--stride", "8"]) == 0
+    assert len(list(indoor.glob("synth-s0-room00@seq-01_*.npz"))) == 3
+    assert threedmatch_records(indoor, 0.30)
+    assert run_cli(["indoor", "--out", str(indoor), "--fragments", "0"]) == 2
+    assert "fragments must be an integer >= 1" in capsys.readouterr().err

@@ -87,13 +87,18 @@ class RefineConfig:
 class GateConfig:
     """Acceptance gates; a registration failing any of them is not accepted.
 
+    ``max_inlier_rmse_factor`` x voxel is the largest accepted inlier RMSE in metres. It only
+    rejects anything when it is below the inlier distance the RMSE is measured at (RANSAC or ICP
+    distance): residuals of a wrong alignment spread evenly over that ball give an RMSE of about
+    0.77 of the distance, a correct one about half (measured with FPFH on the shared real pairs:
+    0.73 voxel indoor at distance 1.5 voxel, 0.49 voxel on KITTI at distance 1.0 voxel).
     ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
     motion (sequential mode) or to identity when no prior is given.
     """
 
     min_inliers: int = 30
     min_fitness: float = 0.05
-    max_inlier_rmse_factor: float = 1.5
+    max_inlier_rmse_factor: float = 1.0
     max_translation: float = math.inf
     max_rotation_deg: float = math.inf
 
@@ -167,6 +172,7 @@ def outdoor() -> RegistrationConfig:
         voxel=VoxelConfig(voxel_size=0.3, min_range=2.0, max_range=80.0),
         descriptor=DescriptorConfig(model="outdoor"),
         ransac=RansacConfig(distance_factor=1.0, ransac_n=4),
+        gates=GateConfig(max_inlier_rmse_factor=0.7),
     )
 
 

@@ -1,0 +1,227 @@
+"""The ``dbenet`` command line: ``register``, ``eval 3dmatch|kitti|pairs``, ``train``, ``synth``.
+
+Thin: parse, call the library, print. Exit codes of ``register``: 0 accepted, 1 rejected (the
+reason is printed), 2 unusable input (one-line reason on stderr). ``train`` and ``synth`` live in
+``dbenet_core.training.cli`` / ``dbenet_core.synthetic.cli`` and are imported only when chosen, so a
+missing training stack never breaks ``dbenet register``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from importlib import import_module
+from typing import TYPE_CHECKING, Callable, Sequence
+
+import numpy as np
+
+from dbenet_core.config import RegistrationConfig, preset, with_voxel_size
+
+if TYPE_CHECKING:
+    from dbenet_core.evaluation import BenchmarkReport
+    from dbenet_core.registration import RegistrationResult
+
+LAZY_SUBCOMMANDS = {
+    "train": ("dbenet_core.training.cli", "train or fine-tune a descriptor network"),
+    "synth": ("dbenet_core.synthetic.cli", "generate synthetic indoor fragments or outdoor drives"),
+}
+EXIT_ACCEPTED, EXIT_REJECTED, EXIT_UNUSABLE = 0, 1, 2
+INPUT_ERROR_TYPES = {
+    "dbenet_core.io": "PointCloudIOError",
+    "dbenet_core.registration": "RegistrationError",
+    "dbenet_core.features": "DescriptorError",
+    "dbenet_core.datasets.threedmatch": "ThreeDMatchError",
+    "dbenet_core.datasets.kitti": "KittiError",
+    "dbenet_core.checkpoints": "CheckpointError",
+    "dbenet_core.model.dbenet": "ModelInputError",
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in LAZY_SUBCOMMANDS:
+        return _run_lazy_subcommand(argv[0], argv[1:])
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_request:
+        return int(exit_request.code or 0)
+    try:
+        return args.handler(args)
+    except _input_errors() as error:
+        print(f"dbenet: error: {error}", file=sys.stderr)
+        return EXIT_UNUSABLE
+
+
+def _input_errors() -> tuple[type[Exception], ...]:
+    """The project's bad-input exception types among the modules loaded so far (none imported here)."""
+    loaded = (sys.modules.get(module) for module in INPUT_ERROR_TYPES)
+    return tuple(getattr(module, name) for module, name in zip(loaded, INPUT_ERROR_TYPES.values()) if module is not None)
+
+
+def _run_lazy_subcommand(name: str, argv: list[str]) -> int:
+    module_name, description = LAZY_SUBCOMMANDS[name]
+    try:
+        module = import_module(module_name)
+    except Exception as error:  # any failure of an optional stack is reported, not raised
+        print(f"dbenet {name}: unavailable ({type(error).__name__}: {error})", file=sys.stderr)
+        return EXIT_UNUSABLE
+    parser = argparse.ArgumentParser(prog=f"dbenet {name}", description=description)
+    module.add_arguments(parser)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_request:
+        return int(exit_request.code or 0)
+    return int(module.main(args))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``register`` and ``eval``; ``train`` / ``synth`` are listed for help only."""
+    parser = argparse.ArgumentParser(prog="dbenet", description="DBENet point-cloud registration")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    registration = commands.add_parser("register", help="register SOURCE onto TARGET (prints T_target_source)")
+    registration.add_argument("source", help="source cloud (.ply .pcd .npy .bin)")
+    registration.add_argument("target", help="target cloud (.ply .pcd .npy .bin)")
+    _add_pipeline_arguments(registration, default_preset="indoor")
+    registration.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    registration.add_argument("--out", help="write the source cloud mapped into the target frame to this .ply")
+    registration.set_defaults(handler=_register)
+
+    evaluation = commands.add_parser("eval", help="run a benchmark").add_subparsers(dest="benchmark_kind", required=True, metavar="BENCHMARK")
+    threedmatch = evaluation.add_parser("3dmatch", help="3DMatch / 3DLoMatch test set (FMR, IR, RR)")
+    threedmatch.add_argument("--root", required=True, help="folder with fragments/<scene>/ and benchmarks/<benchmark>/<scene>/")
+    threedmatch.add_argument("--benchmark", choices=["3DMatch", "3DLoMatch"], default="3DMatch")
+    threedmatch.add_argument("--keypoints", type=int, default=5000, help="random keypoints per fragment (0: all)")
+    threedmatch.add_argument("--scenes", nargs="+", help="only these scenes")
+    threedmatch.add_argument("--max-pairs", type=int, help="at most this many pairs per scene")
+    _add_pipeline_arguments(threedmatch, default_preset="indoor")
+    _add_report_arguments(threedmatch, _eval_3dmatch)
+
+    kitti = evaluation.add_parser("kitti", help="KITTI odometry pairs at least 10 m apart (RTE, RRE, success)")
+    kitti.add_argument("--root", required=True, help="KITTI odometry root (sequences/, poses/)")
+    kitti.add_argument("--sequences", nargs="+", default=["8", "9", "10"], help="sequence numbers")
+    kitti.add_argument("--min-distance", type=float, default=10.0, help="metres between the scans of a pair")
+    kitti.add_argument("--max-pairs", type=int, help="at most this many pairs per sequence")
+    _add_pipeline_arguments(kitti, default_preset="outdoor")
+    _add_report_arguments(kitti, _eval_kitti)
+
+    pairs = evaluation.add_parser("pairs", help="a list of 'SOURCE TARGET GROUND_TRUTH' rows")
+    pairs.add_argument("list", help="text file, one pair per line; paths relative to the file")
+    pairs.add_argument("--max-rotation-error", type=float, default=15.0, help="degrees, success threshold")
+    pairs.add_argument("--max-translation-error", type=float, default=0.3, help="metres, success threshold")
+    _add_pipeline_arguments(pairs, default_preset="indoor")
+    _add_report_arguments(pairs, _eval_pairs)
+
+    for name, (_, description) in LAZY_SUBCOMMANDS.items():
+        commands.add_parser(name, help=f"{description} (see 'dbenet {name} --help')", add_help=False)
+    return parser
+
+
+def _add_pipeline_arguments(parser: argparse.ArgumentParser, default_preset: str) -> None:
+    parser.add_argument("--preset", choices=["indoor", "outdoor"], default=default_preset, help=f"default: {default_preset}")
+    parser.add_argument("--descriptor", choices=["dbenet", "fpfh"], help="default: the preset's (dbenet)")
+    parser.add_argument("--model", help="shipped model name (indoor, outdoor) or checkpoint path")
+    parser.add_argument("--device", help="torch device of the network, e.g. cpu or cuda")
+    parser.add_argument("--voxel", type=_positive_float, help="voxel size in metres (default: the preset's)")
+    parser.add_argument("--refine", action="store_true", help="refine with point-to-plane ICP")
+    parser.add_argument("--seed", type=int, default=0, help="seed of keypoint sampling and RANSAC")
+
+
+def _add_report_arguments(parser: argparse.ArgumentParser, handler: Callable[[argparse.Namespace], int]) -> None:
+    parser.add_argument("--out", help="folder for the Markdown and JSON report")
+    parser.add_argument("--json", action="store_true", help="print the JSON report instead of Markdown")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.set_defaults(handler=handler)
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def config_from_args(args: argparse.Namespace) -> RegistrationConfig:
+    """The preset with the command-line overrides applied."""
+    config = preset(args.preset)
+    if args.voxel is not None:
+        config = with_voxel_size(config, args.voxel)
+    descriptor_overrides = {
+        key: value for key, value in (("name", args.descriptor), ("model", args.model), ("device", args.device)) if value is not None
+    }
+    return config.replace(
+        descriptor=dataclasses.replace(config.descriptor, **descriptor_overrides),
+        refine=dataclasses.replace(config.refine, method="point_to_plane" if args.refine else config.refine.method),
+        match=dataclasses.replace(config.match, seed=args.seed),
+        ransac=dataclasses.replace(config.ransac, seed=args.seed),
+    )
+
+
+def format_result(result: RegistrationResult) -> str:
+    """Human-readable lines: verdict, T_target_source, figures and stage timings (seconds)."""
+    verdict = "accepted" if result.accepted else f"rejected: {result.reason}"
+    matrix = np.array2string(result.transformation, precision=6, suppress_small=True)
+    timings = ", ".join(f"{stage} {seconds:.3f}" for stage, seconds in result.timings.items())
+    return "\n".join(
+        [
+            verdict,
+            "T_target_source =",
+            matrix,
+            f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4f} m  "
+            f"inliers {result.num_inliers} of {result.num_correspondences} correspondences",
+            f"timings (s): {timings}",
+        ]
+    )
+
+
+def _register(args: argparse.Namespace) -> int:
+    from dbenet_core.geometry import transform_points
+    from dbenet_core.io import read_points, write_points
+    from dbenet_core.registration import register
+
+    config = config_from_args(args)
+    source, target = read_points(args.source), read_points(args.target)
+    result = register(source, target, config)
+    if args.out:
+        write_points(args.out, transform_points(source, result.transformation))
+    print(json.dumps(result.to_dict()) if args.json else format_result(result))
+    return EXIT_ACCEPTED if result.accepted else EXIT_REJECTED
+
+
+def _print_report(report: BenchmarkReport, args: argparse.Namespace) -> int:
+    if args.out:
+        report.write(args.out)
+    print(json.dumps(report.to_dict(), indent=2) if args.json else report.to_markdown())
+    return 0
+
+
+def _eval_3dmatch(args: argparse.Namespace) -> int:
+    from dbenet_core.evaluation import evaluate_3dmatch
+
+    report = evaluate_3dmatch(
+        args.root, config_from_args(args), args.benchmark, args.keypoints or None, args.scenes, args.max_pairs, not args.quiet
+    )
+    return _print_report(report, args)
+
+
+def _eval_kitti(args: argparse.Namespace) -> int:
+    from dbenet_core.evaluation import evaluate_kitti
+
+    sequences = [f"{int(sequence):02d}" if sequence.isdigit() else sequence for sequence in args.sequences]
+    report = evaluate_kitti(args.root, sequences, config_from_args(args), args.min_distance, args.max_pairs, not args.quiet)
+    return _print_report(report, args)
+
+
+def _eval_pairs(args: argparse.Namespace) -> int:
+    from dbenet_core.evaluation import evaluate_pairs
+
+    report = evaluate_pairs(args.list, config_from_args(args), args.max_rotation_error, args.max_translation_error, not args.quiet)
+    return _print_report(report, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""Robust pose estimation from correspondences: RANSAC, point-to-plane ICP refinement, covariance
+and acceptance gates.
+
+Every transform is ``T_target_source`` (maps source points into the target frame), metres.
+
+Determinism: :func:`ransac` seeds Open3D's global generator (``o3d.utility.random.seed``) before it
+runs, keypoint sampling is seeded (:mod:`dbenet_core.matching`), and voxelisation, FPFH, matching
+and ICP are deterministic, so a fixed seed gave bit-identical transforms across repeated calls and
+fresh processes here (2 OpenMP threads). Open3D does not guarantee it: its RANSAC evaluates
+hypotheses on several OpenMP threads drawing from that one generator, so which thread gets which
+sample, and where the confidence test stops a round, can depend on scheduling (more so with more
+threads), and where ``time_budget_s`` ends the rounds depends on the machine's speed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dbenet_core.config import RegistrationConfig
+from dbenet_core.geometry import estimate_normals, invert_transform, motion_magnitude, to_open3d, transform_points
+
+RANSAC_ROUND_ITERATIONS = 5000
+MIN_SIGMA = 1e-3
+UNKNOWN_VARIANCE = 1e6
+
+
+@dataclass
+class RansacEstimate:
+    """Best RANSAC hypothesis: the transform, its correspondence inliers, iterations run (an upper
+    bound: Open3D may stop a round early) and whether the confidence was reached within the caps."""
+
+    transformation: np.ndarray
+    inlier_mask: np.ndarray
+    iterations: int
+    converged: bool
+
+
+@dataclass
+class RefineEstimate:
+    """ICP result: transform, fitness (fraction of source points with a target point within the
+    ICP distance), inlier RMSE (m), and the 6x6 information matrix in (x, y, z, roll, pitch, yaw) order."""
+
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    information: np.ndarray
+
+
+def residuals(source_points: np.ndarray, target_points: np.ndarray, transformation: np.ndarray) -> np.ndarray:
+    """Distances (m) between source point ``i`` mapped by ``transformation`` and target point ``i``."""
+    moved = transform_points(np.asarray(source_points, dtype=np.float64), transformation)
+    return np.linalg.norm(moved - target_points, axis=1)
+
+
+def inlier_mask(source_points: np.ndarray, target_points: np.ndarray, transformation: np.ndarray, distance: float) -> np.ndarray:
+    """Rows ``i`` whose source point mapped by ``transformation`` lies within ``distance`` (m) of target point ``i``."""
+    return residuals(source_points, target_points, transformation) <= distance
+
+
+def root_mean_square(values: np.ndarray) -> float:
+    """RMS of ``values``; 0 for an empty array."""
+    return float(np.sqrt(np.mean(np.square(values)))) if len(values) else 0.0
+
+
+def required_iterations(inlier_ratio: float, sample_size: int, confidence: float) -> float:
+    """RANSAC iterations needed to draw one all-inlier sample of ``sample_size`` with ``confidence``."""
+    success = inlier_ratio**sample_size
+    if success <= 0.0:
+        return math.inf
+    if success >= 1.0:
+        return 1.0
+    return math.log(1.0 - confidence) / math.log(1.0 - success)
+
+
+def ransac(source_points: np.ndarray, target_points: np.ndarray, config: RegistrationConfig) -> RansacEstimate:
+    """Open3D correspondence RANSAC on matched pairs (row ``i`` of each array is correspondence ``i``).
+
+    Runs in rounds of :data:`RANSAC_ROUND_ITERATIONS` with Open3D's confidence test inside each round;
+    stops when the best hypothesis so far meets ``config.ransac.confidence``, at
+    ``max_iterations``, or when ``time_budget_s`` is spent, and keeps the hypothesis with most
+    correspondence inliers (ties: smaller residual). EdgeLength + Distance checkers prune samples.
+    """
+    import open3d as o3d
+
+    registration = o3d.pipelines.registration
+    options = config.ransac
+    distance = config.ransac_distance
+    source_cloud, target_cloud = to_open3d(source_points), to_open3d(target_points)
+    pairs = np.repeat(np.arange(len(source_points), dtype=np.int32)[:, None], 2, axis=1)
+    correspondences = o3d.utility.Vector2iVector(pairs)
+    checkers = [
+        registration.CorrespondenceCheckerBasedOnEdgeLength(options.edge_length_threshold),
+        registration.CorrespondenceCheckerBasedOnDistance(distance),
+    ]
+    o3d.utility.random.seed(options.seed)
+    deadline = time.perf_counter() + options.time_budget_s
+    best, best_score, iterations, needed = np.eye(4), (-1, 0.0), 0, math.inf
+    while iterations < options.max_iterations:
+        round_iterations = min(RANSAC_ROUND_ITERATIONS, options.max_iterations - iterations)
+        result = registration.registration_ransac_based_on_correspondence(
+            source_cloud,
+            target_cloud,
+            correspondences,
+            distance,
+            registration.TransformationEstimationPointToPoint(False),
+            options.ransac_n,
+            checkers,
+            registration.RANSACConvergenceCriteria(round_iterations, options.confidence),
+        )
+        iterations += round_iterations
+        score = _hypothesis_score(source_points, target_points, result.transformation, distance)
+        if score > best_score:
+            best, best_score = np.array(result.transformation), score
+        needed = required_iterations(best_score[0] / len(source_points), options.ransac_n, options.confidence)
+        if iterations >= needed or time.perf_counter() >= deadline:
+            break
+    return RansacEstimate(best, inlier_mask(source_points, target_points, best, distance), iterations, iterations >= needed)
+
+
+def _hypothesis_score(source_points: np.ndarray, target_points: np.ndarray, transformation: np.ndarray, distance: float) -> tuple[int, float]:
+    distances = residuals(source_points, target_points, transformation)
+    inliers = distances[distances <= distance]
+    return len(inliers), -root_mean_square(inliers)
+
+
+def evaluate(source_points: np.ndarray, target_points: np.ndarray, transformation: np.ndarray, distance: float) -> tuple[float, float]:
+    """Open3D ``(fitness, inlier_rmse)``: fraction of source points with a target point within
+    ``distance`` (m) under the transform, and the RMSE (m) of those nearest-neighbour pairs."""
+    import open3d as o3d
+
+    result = o3d.pipelines.registration.evaluate_registration(
+        to_open3d(source_points), to_open3d(target_points), distance, transformation
+    )
+    return float(result.fitness), float(result.inlier_rmse)
+
+
+def refine_point_to_plane(
+    source_points: np.ndarray, target_points: np.ndarray, initial_guesses: list[np.ndarray], config: RegistrationConfig
+) -> RefineEstimate:
+    """Point-to-plane ICP of the source cloud onto the target cloud (target normals estimated at
+    ``refine.normal_radius_factor`` x voxel) from each initial guess; keeps the run with the highest
+    fitness (ties: lower RMSE). The information matrix is Open3D's
+    ``get_information_matrix_from_point_clouds`` at the ICP distance, reordered to (x, y, z, roll, pitch, yaw)."""
+    import open3d as o3d
+
+    registration = o3d.pipelines.registration
+    distance = config.refine_distance
+    source_cloud, target_cloud = to_open3d(source_points), to_open3d(target_points)
+    estimate_normals(target_cloud, config.refine.normal_radius_factor * config.voxel_size, 30)
+    criteria = registration.ICPConvergenceCriteria(max_iteration=config.refine.max_iterations)
+    runs = [
+        registration.registration_icp(
+            source_cloud, target_cloud, distance, guess, registration.TransformationEstimationPointToPlane(), criteria
+        )
+        for guess in initial_guesses
+    ]
+    best = max(runs, key=lambda run: (run.fitness, -run.inlier_rmse))
+    information = registration.get_information_matrix_from_point_clouds(
+        source_cloud, target_cloud, distance, best.transformation
+    )
+    return RefineEstimate(np.array(best.transformation), float(best.fitness), float(best.inlier_rmse), open3d_to_xyzrpy(information))
+
+
+def open3d_to_xyzrpy(information: np.ndarray) -> np.ndarray:
+    """Reorder a 6x6 matrix from Open3D's (rx, ry, rz, tx, ty, tz) to (x, y, z, roll, pitch, yaw) order."""
+    order = [3, 4, 5, 0, 1, 2]
+    return np.asarray(information)[np.ix_(order, order)]
+
+
+def point_to_point_information(target_points: np.ndarray) -> np.ndarray:
+    """6x6 information matrix ``sum J^T J`` of point-to-point residuals at target points ``[K, 3]``
+    (m), ``J = [I, -[x]_x]``, in (x, y, z, roll, pitch, yaw) order (small-angle rotation); the
+    convention of Open3D (reordered) and of the 3DMatch gt.info files."""
+    points = np.asarray(target_points, dtype=np.float64)
+    skew_sum = _skew(points.sum(axis=0))
+    rotation_block = np.einsum("ni,nj->ij", points, points)
+    information = np.zeros((6, 6))
+    information[:3, :3] = len(points) * np.eye(3)
+    information[:3, 3:] = -skew_sum
+    information[3:, :3] = skew_sum
+    information[3:, 3:] = np.trace(rotation_block) * np.eye(3) - rotation_block
+    return information
+
+
+def _skew(vector: np.ndarray) -> np.ndarray:
+    x, y, z = vector
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def covariance_from_information(information: np.ndarray, inlier_rmse: float, num_points: int) -> np.ndarray:
+    """6x6 covariance ``sigma^2 H^-1`` (m^2, rad^2; x, y, z, roll, pitch, yaw) of the information
+    ``H`` of ``num_points`` residuals with RMSE ``inlier_rmse`` (m), ``sigma = max(inlier_rmse, MIN_SIGMA)``; ``UNKNOWN_VARIANCE`` on the diagonal when fewer than 3 points
+    constrain the pose. Degenerate directions get very large variances (tiny ridge, no pseudo-inverse)."""
+    if num_points < 3:
+        return UNKNOWN_VARIANCE * np.eye(6)
+    ridge = 1e-9 * max(float(np.trace(information)), 1.0) * np.eye(6)
+    covariance = max(inlier_rmse, MIN_SIGMA) ** 2 * np.linalg.inv(information + ridge)
+    return np.minimum((covariance + covariance.T) / 2.0, UNKNOWN_VARIANCE)
+
+
+def check_gates(
+    num_inliers: int, fitness: float, inlier_rmse: float, transformation: np.ndarray, prior: np.ndarray | None, config: RegistrationConfig
+) -> str | None:
+    """The first acceptance gate the estimate fails, as a message naming the gate, or None when it
+    passes all: min inliers, min fitness, max inlier RMSE (m), max jump (m, deg) relative to the
+    prior (identity when no prior)."""
+    gates = config.gates
+    if num_inliers < gates.min_inliers:
+        return f"gate min_inliers: {num_inliers} inlier correspondences < {gates.min_inliers}"
+    if fitness < gates.min_fitness:
+        return f"gate min_fitness: fitness {fitness:.3f} < {gates.min_fitness}"
+    if inlier_rmse > config.max_inlier_rmse:
+        return f"gate max_inlier_rmse: inlier RMSE {inlier_rmse:.4f} m > {config.max_inlier_rmse:.4f} m"
+    reference = np.eye(4) if prior is None else prior
+    rotation_jump, translation_jump = motion_magnitude(invert_transform(reference) @ transformation)
+    if translation_jump > gates.max_translation:
+        return f"gate max_translation: {translation_jump:.3f} m from the prior > {gates.max_translation} m"
+    if rotation_jump > gates.max_rotation_deg:
+        return f"gate max_rotation_deg: {rotation_jump:.2f} deg from the prior > {gates.max_rotation_deg} deg"
+    return None

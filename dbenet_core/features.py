@@ -1,0 +1,82 @@
+"""Descriptor registry: ``dbenet`` (the network) and ``fpfh`` (Open3D FPFH), behind one interface.
+
+A descriptor maps ``[N, 3]`` points (metres, the cloud's own frame) and a
+:class:`~dbenet_core.config.RegistrationConfig` to ``(keypoints [M, 3] float32, descriptors [M, D]
+float32)``, one descriptor per keypoint, keypoints in the same frame as the input points.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Callable
+
+import numpy as np
+
+from dbenet_core.config import RegistrationConfig
+from dbenet_core.geometry import estimate_normals, to_open3d
+
+Descriptor = Callable[[np.ndarray, RegistrationConfig], tuple[np.ndarray, np.ndarray]]
+
+DESCRIPTORS: dict[str, Descriptor] = {}
+
+
+class DescriptorError(ValueError):
+    """A descriptor that is unknown or cannot run here (e.g. the network stack fails to import)."""
+
+
+def register_descriptor(name: str) -> Callable[[Descriptor], Descriptor]:
+    """Decorator adding a descriptor function to :data:`DESCRIPTORS` under ``name``."""
+
+    def add(function: Descriptor) -> Descriptor:
+        DESCRIPTORS[name] = function
+        return function
+
+    return add
+
+
+def describe(points: np.ndarray, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints and descriptors of ``points`` with the descriptor named by ``config.descriptor.name``."""
+    name = config.descriptor.name
+    try:
+        descriptor = DESCRIPTORS[name]
+    except KeyError:
+        raise DescriptorError(f"unknown descriptor {name!r}; expected one of {sorted(DESCRIPTORS)}") from None
+    keypoints, descriptors = descriptor(points, config)
+    return np.ascontiguousarray(keypoints, dtype=np.float32), np.ascontiguousarray(descriptors, dtype=np.float32)
+
+
+@register_descriptor("fpfh")
+def fpfh_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """33-d FPFH on the voxel-downsampled cloud; normal / feature radii are the config factors x voxel (m)."""
+    import open3d as o3d
+
+    voxel = config.voxel_size
+    options = config.descriptor
+    cloud = to_open3d(points).voxel_down_sample(voxel)
+    estimate_normals(cloud, options.fpfh_normal_radius_factor * voxel, options.fpfh_max_nn_normal)
+    search = o3d.geometry.KDTreeSearchParamHybrid(
+        radius=options.fpfh_feature_radius_factor * voxel, max_nn=options.fpfh_max_nn_feature
+    )
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(cloud, search)
+    return np.asarray(cloud.points), np.asarray(fpfh.data).T
+
+
+@register_descriptor("dbenet")
+def dbenet_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """32-d DBENet descriptors, one per voxel, from the model named (or checkpoint path) in the config."""
+    try:
+        from dbenet_core.model.inference import extract_features
+    except ImportError as error:
+        raise DescriptorError(f"descriptor 'dbenet' is unavailable: the network does not import ({error})") from error
+    model = cached_model(config.descriptor.model, config.descriptor.device)
+    return extract_features(model, np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size)
+
+
+@lru_cache(maxsize=4)
+def cached_model(name_or_path: str, device: str = "cpu"):
+    """The network loaded once per ``(name or checkpoint path, device)``; evaluation mode."""
+    try:
+        from dbenet_core.checkpoints import load_model
+    except ImportError as error:
+        raise DescriptorError(f"descriptor 'dbenet' is unavailable: checkpoints do not import ({error})") from error
+    return load_model(name_or_path, device=device)

@@ -1,0 +1,93 @@
+"""Rigid transforms, subsampling, range cropping and pose errors.
+
+Transforms are 4x4 float64 homogeneous matrices ``T_a_b`` that map points from frame ``b`` into
+frame ``a`` (``p_a = R p_b + t``); distances are metres, angles degrees unless a name says radians.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """4x4 transform from a 3x3 rotation and a 3-vector translation (metres)."""
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = np.reshape(translation, 3)
+    return transform
+
+
+def invert_transform(transform: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform: ``T_b_a`` from ``T_a_b``."""
+    rotation = transform[:3, :3]
+    return make_transform(rotation.T, -rotation.T @ transform[:3, 3])
+
+
+def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """Apply ``T_a_b`` to ``[N, 3]`` points in frame ``b``; returns points in frame ``a`` (input dtype)."""
+    points = np.asarray(points)
+    moved = points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
+    return moved.astype(points.dtype, copy=False)
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """Angle of a 3x3 rotation (degrees, in [0, 180]), robust to round-off."""
+    cosine = (np.trace(rotation) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+def rotation_error_deg(rotation_estimate: np.ndarray, rotation_truth: np.ndarray) -> float:
+    """Relative rotation angle ``arccos((tr(R_est^T R_gt) - 1) / 2)`` in degrees (KITTI RRE, 3DMatch RE)."""
+    return rotation_angle_deg(np.asarray(rotation_estimate)[:3, :3].T @ np.asarray(rotation_truth)[:3, :3])
+
+
+def translation_error(transform_estimate: np.ndarray, transform_truth: np.ndarray) -> float:
+    """``|t_est - t_gt|`` in metres (KITTI RTE, 3DMatch TE)."""
+    return float(np.linalg.norm(np.asarray(transform_estimate)[:3, 3] - np.asarray(transform_truth)[:3, 3]))
+
+
+def transform_errors(transform_estimate: np.ndarray, transform_truth: np.ndarray) -> tuple[float, float]:
+    """``(rotation error deg, translation error m)`` between two 4x4 transforms of the same frames."""
+    return rotation_error_deg(transform_estimate, transform_truth), translation_error(transform_estimate, transform_truth)
+
+
+def motion_magnitude(transform: np.ndarray) -> tuple[float, float]:
+    """``(rotation angle deg, translation norm m)`` of a relative motion."""
+    return rotation_angle_deg(transform[:3, :3]), float(np.linalg.norm(transform[:3, 3]))
+
+
+def crop_range(points: np.ndarray, min_range: float = 0.0, max_range: float = np.inf) -> np.ndarray:
+    """Keep points whose distance to the frame origin (the sensor) is within ``[min_range, max_range]`` metres."""
+    distance = np.linalg.norm(points, axis=1)
+    return points[(distance >= min_range) & (distance <= max_range)]
+
+
+def random_subsample(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray:
+    """At most ``max_points`` points drawn without replacement with a seeded generator (order kept)."""
+    if len(points) <= max_points:
+        return points
+    keep = np.sort(np.random.default_rng(seed).choice(len(points), size=max_points, replace=False))
+    return points[keep]
+
+
+def to_open3d(points: np.ndarray):
+    """An ``open3d.geometry.PointCloud`` holding ``[N, 3]`` points (copied to float64)."""
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Open3D voxel-grid subsampling: one point per occupied ``voxel_size`` (m) cell, the cell's centroid."""
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    return np.asarray(to_open3d(points).voxel_down_sample(voxel_size).points, dtype=np.float32)
+
+
+def estimate_normals(cloud, radius: float, max_nn: int) -> None:
+    """Estimate unit normals of an Open3D cloud in place (hybrid radius / k search, radius in metres),
+    oriented towards the frame origin (the sensor / camera of a scan or fragment)."""
+    import open3d as o3d
+
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    cloud.orient_normals_towards_camera_location(np.zeros(3))

@@ -1,0 +1,292 @@
+"""One registration: points -> features -> matching -> RANSAC -> optional ICP -> gates -> result;
+and :class:`Odometry`, the sequential scan-to-scan mode (like KISS-ICP's ``register_frame``).
+
+Frames: ``T_target_source`` maps source points into the target frame; metres, seconds.
+
+Figures of a result: ``fitness`` and ``inlier_rmse`` are Open3D's evaluation of the final transform
+on the keypoint clouds (the descriptor's voxel-downsampled points), i.e. the fraction of source
+keypoints with a target keypoint within the RANSAC distance (ICP distance when refined) and the
+RMSE of those pairs; ``num_inliers`` counts the matched correspondences that the final transform
+maps within the RANSAC distance. ``covariance`` is ``sigma^2 H^-1`` with ``H`` the information
+matrix of the refinement (Open3D ``get_information_matrix_from_point_clouds``) and sigma the ICP
+inlier RMSE when ICP ran, else the point-to-point information of the RANSAC inlier
+correspondences and their residual RMSE; it is the covariance of a small motion (x, y, z, roll,
+pitch, yaw) applied in the target frame to the estimate, as ROS pose covariances are.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dbenet_core.config import RegistrationConfig
+from dbenet_core.estimation import (
+    check_gates,
+    covariance_from_information,
+    evaluate,
+    inlier_mask,
+    point_to_point_information,
+    ransac,
+    refine_point_to_plane,
+    residuals,
+    root_mean_square,
+)
+from dbenet_core.features import describe
+from dbenet_core.geometry import crop_range, random_subsample
+from dbenet_core.matching import correspondences
+
+
+class RegistrationError(ValueError):
+    """Unusable input: an empty, malformed or non-finite cloud, or too few points for the estimator."""
+
+
+@dataclass
+class Features:
+    """Keypoints ``[M, 3]`` float32 (metres, the cloud's own frame), descriptors ``[M, D]`` float32,
+    and the seconds each preprocessing / descriptor stage took."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of :func:`register`; see the module docstring for what each figure measures."""
+
+    transformation: np.ndarray
+    accepted: bool
+    reason: str | None
+    fitness: float
+    inlier_rmse: float
+    num_correspondences: int
+    num_inliers: int
+    source_keypoints: np.ndarray
+    target_keypoints: np.ndarray
+    inlier_mask: np.ndarray
+    covariance: np.ndarray
+    timings: dict[str, float]
+    ransac_iterations: int = 0
+    ransac_converged: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe summary (lists and numbers; the correspondences are left out, their count is kept)."""
+        return {
+            "transformation": self.transformation.tolist(),
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "fitness": self.fitness,
+            "inlier_rmse": self.inlier_rmse,
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": self.num_inliers,
+            "covariance": self.covariance.tolist(),
+            "timings": dict(self.timings),
+            "ransac_iterations": self.ransac_iterations,
+            "ransac_converged": self.ransac_converged,
+        }
+
+
+def validate_points(points: np.ndarray, role: str = "cloud") -> np.ndarray:
+    """``points`` as a float32 ``[N, 3]`` array; raises :class:`RegistrationError` naming ``role``
+    when it is not ``N x 3`` (or more columns), is empty, or holds NaN / infinite coordinates."""
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] < 3 or not np.issubdtype(array.dtype, np.number):
+        raise RegistrationError(f"{role}: expected an N x 3 numeric array of points, got shape {array.shape} dtype {array.dtype}")
+    if len(array) == 0:
+        raise RegistrationError(f"{role}: the cloud is empty")
+    finite = np.isfinite(array[:, :3]).all(axis=1)
+    if not finite.all():
+        raise RegistrationError(f"{role}: {int((~finite).sum())} of {len(array)} points have NaN or infinite coordinates")
+    return np.ascontiguousarray(array[:, :3], dtype=np.float32)
+
+
+def compute_features(points: np.ndarray, config: RegistrationConfig, role: str = "cloud") -> Features:
+    """Preprocess (range crop, ``max_points`` seeded subsampling) and describe ``[N, 3]`` points
+    (metres, own frame). Raises :class:`RegistrationError` when the input is unusable or fewer
+    keypoints remain than RANSAC samples (``ransac_n``)."""
+    points = validate_points(points, role)
+    started = time.perf_counter()
+    voxel = config.voxel
+    kept = crop_range(points, voxel.min_range, voxel.max_range)
+    if voxel.max_points is not None:
+        kept = random_subsample(kept, voxel.max_points, config.match.seed)
+    if len(kept) == 0:
+        raise RegistrationError(f"{role}: no points within range [{voxel.min_range}, {voxel.max_range}] m of the sensor")
+    preprocessed = time.perf_counter()
+    keypoints, descriptors = describe(kept, config)
+    if len(keypoints) < config.ransac.ransac_n:
+        raise RegistrationError(
+            f"{role}: only {len(keypoints)} keypoints after {config.voxel_size} m voxelisation; "
+            f"RANSAC needs at least {config.ransac.ransac_n}"
+        )
+    done = time.perf_counter()
+    return Features(keypoints, descriptors, {"preprocess": preprocessed - started, "descriptor": done - preprocessed})
+
+
+def register(
+    source: np.ndarray | None,
+    target: np.ndarray | None,
+    config: RegistrationConfig,
+    *,
+    source_features: Features | None = None,
+    target_features: Features | None = None,
+    prior: np.ndarray | None = None,
+) -> RegistrationResult:
+    """Estimate ``T_target_source`` between two ``[N, 3]`` clouds (metres, own frames).
+
+    Precomputed ``source_features`` / ``target_features`` are used instead of describing the
+    clouds again (the cloud may then be None). ``prior`` (4x4 ``T_target_source``) is an extra ICP
+    initial guess and the reference of the jump gates. Unusable input raises
+    :class:`RegistrationError`; a failed estimate returns ``accepted=False`` with ``reason``.
+    """
+    started = time.perf_counter()
+    timings: dict[str, float] = {}
+    source_features = _features_of(source, source_features, config, "source", timings)
+    target_features = _features_of(target, target_features, config, "target", timings)
+
+    stage = time.perf_counter()
+    source_indices, target_indices = correspondences(source_features.descriptors, target_features.descriptors, config.match)
+    source_matched = source_features.keypoints[source_indices]
+    target_matched = target_features.keypoints[target_indices]
+    timings["matching"] = time.perf_counter() - stage
+
+    fallback = np.eye(4) if prior is None else np.asarray(prior, dtype=np.float64)
+    if len(source_indices) < config.ransac.ransac_n:
+        return _unestimated(
+            source_matched, target_matched, fallback, timings, started,
+            f"matching: {len(source_indices)} correspondences, RANSAC needs at least {config.ransac.ransac_n}",
+        )
+
+    stage = time.perf_counter()
+    estimate = ransac(source_matched, target_matched, config)
+    timings["ransac"] = time.perf_counter() - stage
+
+    stage = time.perf_counter()
+    if config.refine.method == "point_to_plane":
+        guesses = [estimate.transformation] + ([fallback] if prior is not None else [])
+        refined = refine_point_to_plane(source_features.keypoints, target_features.keypoints, guesses, config)
+        transformation, fitness, rmse = refined.transformation, refined.fitness, refined.inlier_rmse
+        mask = inlier_mask(source_matched, target_matched, transformation, config.ransac_distance)
+        information, constraining = refined.information, int(refined.fitness * len(source_features.keypoints))
+        sigma = rmse
+    else:
+        transformation, mask = estimate.transformation, estimate.inlier_mask
+        fitness, rmse = evaluate(source_features.keypoints, target_features.keypoints, transformation, config.ransac_distance)
+        information, constraining = point_to_point_information(target_matched[mask]), int(mask.sum())
+        sigma = root_mean_square(residuals(source_matched[mask], target_matched[mask], transformation))
+    timings["refine"] = time.perf_counter() - stage
+
+    num_inliers = int(mask.sum())
+    reason = check_gates(num_inliers, fitness, rmse, transformation, prior, config)
+    timings["total"] = time.perf_counter() - started
+    return RegistrationResult(
+        transformation=transformation,
+        accepted=reason is None,
+        reason=reason,
+        fitness=fitness,
+        inlier_rmse=rmse,
+        num_correspondences=len(source_indices),
+        num_inliers=num_inliers,
+        source_keypoints=source_matched,
+        target_keypoints=target_matched,
+        inlier_mask=mask,
+        covariance=covariance_from_information(information, sigma, constraining),
+        timings=timings,
+        ransac_iterations=estimate.iterations,
+        ransac_converged=estimate.converged,
+    )
+
+
+def _features_of(
+    points: np.ndarray | None, features: Features | None, config: RegistrationConfig, role: str, timings: dict[str, float]
+) -> Features:
+    started = time.perf_counter()
+    if features is None:
+        if points is None:
+            raise RegistrationError(f"{role}: neither points nor precomputed features were given")
+        features = compute_features(points, config, role)
+    timings[f"features_{role}"] = time.perf_counter() - started
+    return features
+
+
+def _unestimated(
+    source_matched: np.ndarray, target_matched: np.ndarray, transformation: np.ndarray,
+    timings: dict[str, float], started: float, reason: str,
+) -> RegistrationResult:
+    timings.update(ransac=0.0, refine=0.0, total=time.perf_counter() - started)
+    return RegistrationResult(
+        transformation=transformation,
+        accepted=False,
+        reason=reason,
+        fitness=0.0,
+        inlier_rmse=0.0,
+        num_correspondences=len(source_matched),
+        num_inliers=0,
+        source_keypoints=source_matched,
+        target_keypoints=target_matched,
+        inlier_mask=np.zeros(len(source_matched), dtype=bool),
+        covariance=covariance_from_information(np.zeros((6, 6)), 0.0, 0),
+        timings=timings,
+    )
+
+
+@dataclass
+class OdometryStep:
+    """What one :meth:`Odometry.register_frame` call did: ``result`` (None on the first frame and
+    on re-initialisation), ``pose`` (4x4 ``T_odom_base`` after this frame), whether the frame was
+    accepted, whether the state was re-initialised, and the current run of rejections."""
+
+    result: RegistrationResult | None
+    pose: np.ndarray
+    accepted: bool
+    reinitialized: bool
+    consecutive_rejections: int
+
+
+class Odometry:
+    """Sequential scan-to-scan registration with a constant-velocity prior.
+
+    Each frame is registered against the last accepted scan, whose :class:`Features` are reused.
+    The prior is the last accepted one-frame relative motion, compounded once per frame rejected
+    since then; it seeds the ICP refinement and the jump gates (a motion accepted across a gap of
+    rejected frames does not replace the one-frame motion). After ``max_consecutive_rejections`` rejections
+    in a row the next scan becomes the new reference (the pose continues from the last accepted
+    pose, the prior restarts from identity).
+    """
+
+    def __init__(self, config: RegistrationConfig, max_consecutive_rejections: int = 5) -> None:
+        self.config = config
+        self.max_consecutive_rejections = max_consecutive_rejections
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: the next frame starts a new trajectory at the identity pose."""
+        self.pose = np.eye(4)
+        self.poses: list[np.ndarray] = []
+        self._reference: Features | None = None
+        self._motion = np.eye(4)
+        self._rejections = 0
+
+    def register_frame(self, points: np.ndarray) -> OdometryStep:
+        """Register ``[N, 3]`` points (metres, sensor frame) against the previous accepted scan."""
+        features = compute_features(points, self.config, "scan")
+        if self._reference is None or self._rejections >= self.max_consecutive_rejections:
+            reinitialized = self._reference is not None
+            self._reference, self._motion, self._rejections = features, np.eye(4), 0
+            if not reinitialized:
+                self.poses.append(self.pose.copy())
+            return OdometryStep(None, self.pose.copy(), not reinitialized, reinitialized, 0)
+        prior = np.linalg.matrix_power(self._motion, self._rejections + 1)
+        result = register(None, None, self.config, source_features=features, target_features=self._reference, prior=prior)
+        if result.accepted:
+            self.pose = self.pose @ result.transformation
+            self.poses.append(self.pose.copy())
+            if self._rejections == 0:
+                self._motion = result.transformation
+            self._reference, self._rejections = features, 0
+        else:
+            self._rejections += 1
+        return OdometryStep(result, self.pose.copy(), result.accepted, False, self._rejections)

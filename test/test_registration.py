@@ -1,0 +1,310 @@
+"""Registration core: io, geometry, matching, estimation, register() and Odometry on synthetic scenes
+with known motion (FPFH descriptor), plus the DBENet descriptor path with a random network."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from scipy.spatial.transform import Rotation
+
+from dbenet_core.config import GateConfig, MatchConfig, RefineConfig, RegistrationConfig, indoor, with_voxel_size
+from dbenet_core.estimation import (
+    check_gates,
+    covariance_from_information,
+    open3d_to_xyzrpy,
+    point_to_point_information,
+    required_iterations,
+)
+from dbenet_core.geometry import (
+    crop_range,
+    invert_transform,
+    make_transform,
+    transform_errors,
+    transform_points,
+    voxel_downsample,
+)
+from dbenet_core.io import PointCloudIOError, read_points, read_transform, write_points
+from dbenet_core.matching import correspondences, match_features, sample_keypoints
+from dbenet_core.registration import Odometry, RegistrationError, compute_features, register
+
+VOXEL = 0.08
+
+
+def fpfh_config(**sections) -> RegistrationConfig:
+    """Indoor preset at 8 cm voxels with the FPFH descriptor (no network weights needed)."""
+    config = with_voxel_size(indoor(), VOXEL)
+    return config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"), **sections)
+
+
+def synthetic_terrain(layout_seed: int = 0, sample_seed: int = 1, count: int = 10000) -> np.ndarray:
+    """A 4 x 4 m height field of 25 Gaussian bumps sampled at ``count`` random points: the same
+    layout seed gives the same surface, the sample seed different points on it. Metres, own frame."""
+    layout = np.random.default_rng(layout_seed)
+    centres, widths, heights = layout.uniform(0, 4, (25, 2)), layout.uniform(0.15, 0.5, 25), layout.uniform(-0.4, 0.6, 25)
+    xy = np.random.default_rng(sample_seed).uniform(0, 4, (count, 2))
+    squared_distances = ((xy[:, None, :] - centres[None]) ** 2).sum(axis=-1)
+    z = (heights * np.exp(-squared_distances / (2 * widths**2))).sum(axis=1)
+    return np.column_stack([xy, z]).astype(np.float32)
+
+
+KNOWN_MOTION = make_transform(Rotation.from_euler("zyx", [25.0, 5.0, -4.0], degrees=True).as_matrix(), [0.4, -0.2, 0.1])
+
+
+@pytest.fixture(scope="module")
+def terrain_pair() -> tuple[np.ndarray, np.ndarray]:
+    """(source, target) clouds of the terrain: target in the terrain frame, source in a frame moved by
+    KNOWN_MOTION (T_target_source) with 2 mm noise and independent sampling."""
+    target = synthetic_terrain(sample_seed=1)
+    source = synthetic_terrain(sample_seed=3)
+    source = transform_points(source + np.random.default_rng(2).normal(scale=0.002, size=source.shape), invert_transform(KNOWN_MOTION))
+    return source.astype(np.float32), target
+
+
+@pytest.fixture(scope="module")
+def terrain_features(terrain_pair):
+    """FPFH features of the terrain pair, computed once for the tests that vary only the estimation."""
+    return tuple(compute_features(points, fpfh_config()) for points in terrain_pair)
+
+
+# ---- io and geometry -------------------------------------------------------------------------
+
+def test_read_points_formats_round_trip(tmp_path):
+    points = np.random.default_rng(0).random((50, 3)).astype(np.float32)
+    np.save(tmp_path / "cloud.npy", np.hstack([points, np.ones((50, 2), np.float32)]))
+    np.hstack([points, np.zeros((50, 1), np.float32)]).tofile(tmp_path / "scan.bin")
+    write_points(tmp_path / "cloud.ply", points)
+    import open3d as o3d
+
+    o3d.io.write_point_cloud(str(tmp_path / "cloud.pcd"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64))))
+    for name in ("cloud.npy", "scan.bin", "cloud.ply", "cloud.pcd"):
+        read = read_points(tmp_path / name)
+        assert read.dtype == np.float32 and read.shape == (50, 3), name
+        np.testing.assert_allclose(read, points, atol=1e-6, err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "name, content, message",
+    [
+        ("missing.ply", None, "no such file"),
+        ("cloud.xyz", b"1 2 3\n", "unsupported point-cloud type"),
+        ("flat.npy", np.zeros(6), "N x 3"),
+        ("text.npy", np.array([["a", "b", "c"]]), "numeric"),
+        ("broken.npy", b"not numpy", "not a readable .npy"),
+        ("short.bin", b"\0" * 20, "not a whole number of KITTI points"),
+        ("empty.ply", b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n", "no points"),
+    ],
+)
+def test_read_points_rejects_bad_files_with_a_named_reason(tmp_path, name, content, message):
+    path = tmp_path / name
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    elif content is not None:
+        np.save(path, content)
+    with pytest.raises(PointCloudIOError, match=message) as error:
+        read_points(path)
+    assert name in str(error.value)
+
+
+def test_read_transform_accepts_4x4_and_kitti_rows_and_rejects_others(tmp_path):
+    (tmp_path / "full.txt").write_text("# comment\n" + "\n".join(" ".join(map(str, row)) for row in KNOWN_MOTION))
+    (tmp_path / "row.txt").write_text(" ".join(map(str, KNOWN_MOTION[:3].ravel())))
+    (tmp_path / "bad.txt").write_text("1 2 3\n")
+    np.testing.assert_allclose(read_transform(tmp_path / "full.txt"), KNOWN_MOTION)
+    np.testing.assert_allclose(read_transform(tmp_path / "row.txt"), KNOWN_MOTION)
+    with pytest.raises(PointCloudIOError, match="expected a 4x4"):
+        read_transform(tmp_path / "bad.txt")
+
+
+def test_geometry_helpers():
+    points = np.array([[1.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, 0.0, 50.0]])
+    moved = transform_points(points, KNOWN_MOTION)
+    np.testing.assert_allclose(transform_points(moved, invert_transform(KNOWN_MOTION)), points, atol=1e-12)
+    np.testing.assert_allclose(invert_transform(KNOWN_MOTION) @ KNOWN_MOTION, np.eye(4), atol=1e-12)
+    assert crop_range(points, 2.0, 10.0).tolist() == [[0.0, 5.0, 0.0]]
+    grid = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.31, 0.0, 0.0]])
+    assert len(voxel_downsample(grid, 0.1)) == 2
+    rotation_error, translation_error = transform_errors(KNOWN_MOTION, np.eye(4))
+    assert rotation_error == pytest.approx(np.degrees(Rotation.from_matrix(KNOWN_MOTION[:3, :3]).magnitude()))
+    assert translation_error == pytest.approx(np.linalg.norm([0.4, -0.2, 0.1]))
+
+
+# ---- matching ----------------------------------------------------------------------------------
+
+def test_mutual_matching_keeps_only_mutual_nearest_neighbours():
+    source = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.9, 0.1]], np.float32)
+    target = np.array([[0.0, 1.05], [1.0, 0.05], [0.05, 0.0]], np.float32)
+    source_indices, target_indices = match_features(source, target, mutual=True)
+    assert list(zip(source_indices, target_indices)) == [(0, 2), (1, 1), (2, 0)]
+    all_source, all_target = match_features(source, target, mutual=False)
+    assert list(zip(all_source, all_target)) == [(0, 2), (1, 1), (2, 0), (3, 1)]
+
+
+def test_keypoint_sampling_is_seeded_and_bounded():
+    first = sample_keypoints(1000, 100, seed=4)
+    assert len(first) == 100 and len(set(first)) == 100 and np.all(np.diff(first) > 0)
+    assert np.array_equal(first, sample_keypoints(1000, 100, seed=4))
+    assert not np.array_equal(first, sample_keypoints(1000, 100, seed=5))
+    assert np.array_equal(sample_keypoints(50, 100), np.arange(50))
+    descriptors = np.random.default_rng(0).random((1000, 8)).astype(np.float32)
+    source_indices, target_indices = correspondences(descriptors, descriptors, MatchConfig(num_keypoints=100, seed=4))
+    assert np.array_equal(source_indices, first) and np.array_equal(target_indices, first)
+
+
+# ---- estimation --------------------------------------------------------------------------------
+
+def test_point_to_point_information_matches_open3d_in_xyz_rpy_order():
+    import open3d as o3d
+
+    points = np.random.default_rng(0).random((200, 3)) * [2.0, 1.0, 0.5] + [1.0, -3.0, 0.2]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    open3d_information = o3d.pipelines.registration.get_information_matrix_from_point_clouds(cloud, cloud, 0.01, np.eye(4))
+    np.testing.assert_allclose(point_to_point_information(points), open3d_to_xyzrpy(open3d_information), rtol=1e-9, atol=1e-9)
+    information = point_to_point_information(points)
+    assert np.allclose(information[:3, :3], 200 * np.eye(3))
+    covariance = covariance_from_information(information, inlier_rmse=0.01, num_points=200)
+    assert np.all(np.linalg.eigvalsh(covariance) > 0)
+    assert covariance[0, 0] == pytest.approx(1e-4 * np.linalg.inv(information)[0, 0], rel=1e-6)
+
+
+def test_required_iterations_follows_the_ransac_formula():
+    assert required_iterations(0.5, 3, 0.999) == pytest.approx(np.log(0.001) / np.log(1 - 0.125))
+    assert required_iterations(0.0, 3, 0.999) == np.inf
+
+
+def test_gates_name_the_failing_gate():
+    config = fpfh_config(gates=GateConfig(min_inliers=10, min_fitness=0.2, max_translation=0.5, max_rotation_deg=10.0))
+    step = make_transform(np.eye(3), [0.3, 0.0, 0.0])
+    assert check_gates(50, 0.5, 0.01, step, None, config) is None
+    assert "min_inliers" in check_gates(5, 0.5, 0.01, step, None, config)
+    assert "min_fitness" in check_gates(50, 0.1, 0.01, step, None, config)
+    assert "max_inlier_rmse" in check_gates(50, 0.5, 1.0, step, None, config)
+    assert "max_translation" in check_gates(50, 0.5, 0.01, step @ step, None, config)
+    assert check_gates(50, 0.5, 0.01, step @ step, step, config) is None
+    turn = make_transform(Rotation.from_euler("z", 15, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
+    assert "max_rotation_deg" in check_gates(50, 0.5, 0.01, turn, None, config)
+
+
+# ---- register() --------------------------------------------------------------------------------
+
+def test_register_recovers_a_known_motion(terrain_features):
+    result = register(None, None, fpfh_config(), source_features=terrain_features[0], target_features=terrain_features[1])
+    rotation_error, translation_error = transform_errors(result.transformation, KNOWN_MOTION)
+    assert result.accepted and result.reason is None
+    assert rotation_error < 3.0 and translation_error < 0.1
+    assert result.num_inliers == int(result.inlier_mask.sum()) >= 30
+    assert result.source_keypoints.shape == result.target_keypoints.shape == (result.num_correspondences, 3)
+    moved = transform_points(result.source_keypoints[result.inlier_mask], result.transformation)
+    assert np.all(np.linalg.norm(moved - result.target_keypoints[result.inlier_mask], axis=1) <= 1.5 * VOXEL + 1e-6)
+    assert 0.3 < result.fitness <= 1.0 and 0.0 < result.inlier_rmse < 1.5 * VOXEL
+    assert np.allclose(result.covariance, result.covariance.T) and np.all(np.linalg.eigvalsh(result.covariance) > 0)
+    assert set(result.timings) >= {"features_source", "features_target", "matching", "ransac", "refine", "total"}
+    summary = result.to_dict()
+    assert summary["accepted"] is True and np.allclose(summary["transformation"], result.transformation)
+
+
+def test_register_is_deterministic_with_a_fixed_seed_and_reuses_features(terrain_pair, terrain_features):
+    first = register(*terrain_pair, fpfh_config())
+    second = register(None, None, fpfh_config(), source_features=terrain_features[0], target_features=terrain_features[1])
+    assert np.array_equal(first.transformation, second.transformation)
+    assert first.num_inliers == second.num_inliers and first.num_correspondences == second.num_correspondences
+
+
+def test_refinement_starts_from_the_prior_and_uses_icp_information(terrain_features):
+    source_features, target_features = terrain_features
+    refined = register(
+        None, None, fpfh_config(refine=RefineConfig(method="point_to_plane")),
+        source_features=source_features, target_features=target_features, prior=KNOWN_MOTION,
+    )
+    rotation_error, translation_error = transform_errors(refined.transformation, KNOWN_MOTION)
+    assert refined.accepted and rotation_error < 0.5 and translation_error < 0.01
+    unrefined = register(None, None, fpfh_config(), source_features=source_features, target_features=target_features)
+    assert np.trace(refined.covariance[:3, :3]) < np.trace(unrefined.covariance[:3, :3])
+
+
+def test_gate_rejection_is_reported_with_reason(terrain_features):
+    source_features, target_features = terrain_features
+    result = register(
+        None, None, fpfh_config(gates=GateConfig(max_translation=0.1)), source_features=source_features, target_features=target_features
+    )
+    assert not result.accepted and result.reason.startswith("gate max_translation")
+
+
+@pytest.mark.parametrize(
+    "points, message",
+    [
+        (np.zeros((0, 3), np.float32), "empty"),
+        (np.zeros((10, 2), np.float32), "N x 3"),
+        (np.array([[0.0, 0.0, np.nan]] * 10, np.float32), "NaN or infinite"),
+        (np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], np.float32), "RANSAC needs at least 3"),
+    ],
+)
+def test_unusable_input_raises_registration_error(terrain_pair, points, message):
+    with pytest.raises(RegistrationError, match=message) as error:
+        register(points, terrain_pair[1], fpfh_config())
+    assert str(error.value).startswith("source")
+
+
+def test_range_crop_that_removes_everything_is_named():
+    config = fpfh_config(voxel=dataclasses.replace(fpfh_config().voxel, min_range=100.0))
+    with pytest.raises(RegistrationError, match="no points within range"):
+        compute_features(synthetic_terrain(), config)
+
+
+# ---- Odometry ----------------------------------------------------------------------------------
+
+def _drive(frames: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Scans of the terrain from poses moving 0.15 m and 3 degrees per frame: (scans, T_odom_base poses)."""
+    step = make_transform(Rotation.from_euler("z", 3.0, degrees=True).as_matrix(), [0.15, 0.05, 0.0])
+    poses = [np.linalg.matrix_power(step, index) for index in range(frames)]
+    scans = [transform_points(synthetic_terrain(sample_seed=10 + index), invert_transform(pose)) for index, pose in enumerate(poses)]
+    return scans, poses
+
+
+def test_odometry_tracks_a_drive():
+    scans, poses = _drive(3)
+    odometry = Odometry(fpfh_config(refine=RefineConfig(method="point_to_plane")))
+    steps = [odometry.register_frame(scan) for scan in scans]
+    assert steps[0].result is None and steps[0].accepted and not steps[0].reinitialized
+    assert all(step.accepted and step.result is not None for step in steps[1:])
+    assert len(odometry.poses) == 3
+    rotation_error, translation_error = transform_errors(odometry.pose, poses[-1])
+    assert rotation_error < 0.5 and translation_error < 0.02
+    odometry.reset()
+    assert odometry.poses == [] and np.array_equal(odometry.pose, np.eye(4))
+
+
+def test_odometry_reinitialises_after_consecutive_rejections():
+    scans, _ = _drive(2)
+    odometry = Odometry(fpfh_config(gates=GateConfig(min_inliers=10**6)), max_consecutive_rejections=2)
+    steps = [odometry.register_frame(scan) for scan in (scans[0], scans[1], scans[1], scans[1])]
+    assert [step.accepted for step in steps] == [True, False, False, False]
+    assert [step.consecutive_rejections for step in steps] == [0, 1, 2, 0]
+    assert steps[3].reinitialized and steps[3].result is None
+    assert "min_inliers" in steps[1].result.reason
+    assert all(np.array_equal(step.pose, np.eye(4)) for step in steps)
+
+
+# ---- the DBENet descriptor -------------------------------------------------------------------
+
+def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
+    try:
+        import torch
+        from dbenet_core.checkpoints import save_checkpoint
+        from dbenet_core.model import ModelConfig, build_model
+    except Exception as error:  # the network package is written in parallel; skip until it imports
+        pytest.skip(f"dbenet_core.model / dbenet_core.checkpoints not importable yet: {type(error).__name__}: {error}")
+    torch.manual_seed(0)
+    model = build_model(ModelConfig.indoor())
+    weights_path, _ = save_checkpoint(model, tmp_path / "random_indoor")
+    config = with_voxel_size(fpfh_config(), 0.1)
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, name="dbenet", model=str(weights_path)))
+    small = synthetic_terrain(count=3000)
+    features = compute_features(small, config)
+    assert features.descriptors.shape == (len(features.keypoints), 32)
+    np.testing.assert_allclose(np.linalg.norm(features.descriptors, axis=1), 1.0, atol=1e-4)
+    result = register(transform_points(small, invert_transform(KNOWN_MOTION)), None, config, target_features=features)
+    assert result.transformation.shape == (4, 4) and result.num_correspondences > 0
+    assert result.accepted or result.reason

@@ -1,0 +1,7 @@
+"""dbenet_ros: the rclpy registration node, offline bag replay, a bag player and the end-to-end demo.
+
+Modules: ``register_node`` (node ``dbenet_register``), ``params`` (parameters <-> RegistrationConfig),
+``outputs`` (the output messages, shared by the node and the replay), ``replay`` (offline bag ->
+odometry outputs), ``play_bag`` (bag -> live topics), ``trajectory`` (trajectory files, plot,
+metrics), ``recorder`` (in-process topic recording), ``demo`` (synthetic drive through the live node).
+"""

@@ -1,0 +1,148 @@
+"""The messages dbenet_register outputs, built once for the live node (rclpy) and the replay (rosbags).
+
+:class:`OutputBuilder` turns a registration result or an odometry step into a dict
+``{topic: message}`` (topics relative to the node's namespace, as in :data:`TOPICS`) in the
+requested flavour, and keeps the odometry state the messages need: the accumulated pose
+covariance and the previous stamp (for the twist). Every stamp is an input header stamp (ns).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from dbenet_core.geometry import invert_transform, transform_points
+from dbenet_core.registration import OdometryStep, RegistrationResult
+from msg_tools.diagnostics import diagnostic_array
+from msg_tools.markers import correspondence_markers
+from msg_tools.messages import Flavour
+from msg_tools.pointcloud2 import encode_pointcloud2
+from msg_tools.poses import odometry, pose_with_covariance_stamped, tf_message, transform_stamped
+
+ODOMETRY, POSE, CORRESPONDENCES, ALIGNED_POINTS = "odometry", "pose", "correspondences", "aligned_points"
+DIAGNOSTICS, TF = "/diagnostics", "/tf"
+TOPICS = (ODOMETRY, POSE, CORRESPONDENCES, ALIGNED_POINTS, DIAGNOSTICS, TF)
+DIAGNOSTIC_NAME = "dbenet_register: registration"
+ORIGIN_VARIANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class OutputOptions:
+    """Frames and optional outputs: ``base_frame`` empty means the input cloud's frame."""
+
+    odom_frame: str = "odom"
+    base_frame: str = ""
+    markers: bool = True
+    aligned: bool = False
+    tf: bool = True
+    max_markers: int = 500
+
+
+def compose_pose_covariance(pose_covariance: np.ndarray, T_odom_target: np.ndarray, relative_covariance: np.ndarray) -> np.ndarray:
+    """Covariance (x, y, z, roll, pitch, yaw; odom frame) of ``T_odom_target @ T_target_source``.
+
+    ``relative_covariance`` is the registration's covariance in the target frame; it is moved into
+    the odom frame with the adjoint of ``T_odom_target`` and added (independent increments).
+    """
+    rotation, translation = T_odom_target[:3, :3], T_odom_target[:3, 3]
+    skew = np.array([[0.0, -translation[2], translation[1]], [translation[2], 0.0, -translation[0]],
+                     [-translation[1], translation[0], 0.0]])
+    adjoint = np.zeros((6, 6))
+    adjoint[:3, :3] = rotation
+    adjoint[:3, 3:] = skew @ rotation
+    adjoint[3:, 3:] = rotation
+    return pose_covariance + adjoint @ relative_covariance @ adjoint.T
+
+
+def twist_of(T_previous_current: np.ndarray, covariance: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean twist (vx, vy, vz, wx, wy, wz; m/s, rad/s) over ``dt_s`` seconds of a relative motion, and its covariance."""
+    rates = np.concatenate([T_previous_current[:3, 3], Rotation.from_matrix(T_previous_current[:3, :3]).as_rotvec()])
+    return rates / dt_s, covariance / dt_s**2
+
+
+def step_status(step: OdometryStep, max_consecutive_rejections: int) -> tuple[str, str]:
+    """Diagnostic level ("OK" / "WARN" / "ERROR") and message of an odometry step."""
+    if step.result is None:
+        return ("WARN", "re-initialised from this scan") if step.reinitialized else ("OK", "first scan")
+    if step.accepted:
+        return "OK", "accepted"
+    if step.consecutive_rejections >= max_consecutive_rejections:
+        return "ERROR", (f"rejected ({step.result.reason}); {step.consecutive_rejections} in a row, "
+                         "re-initialising from the next scan")
+    return "WARN", f"rejected ({step.result.reason})"
+
+
+def result_values(result: RegistrationResult) -> dict[str, object]:
+    """Diagnostic figures of a registration."""
+    return {
+        "fitness": result.fitness,
+        "inliers": result.num_inliers,
+        "correspondences": result.num_correspondences,
+        "inlier_rmse_m": result.inlier_rmse,
+        "registration_ms": 1000.0 * result.timings.get("total", 0.0),
+    }
+
+
+class OutputBuilder:
+    """Builds the output messages in ``flavour`` ("rclpy" or a rosbags Typestore)."""
+
+    def __init__(self, options: OutputOptions, flavour: Flavour = "rclpy") -> None:
+        self.options = options
+        self.flavour = flavour
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the odometry state (covariance back to the origin's, no previous stamp)."""
+        self.pose_covariance = ORIGIN_VARIANCE * np.eye(6)
+        self._previous_stamp_ns: int | None = None
+
+    def registration(self, result: RegistrationResult, source_points: np.ndarray, stamp_ns: int,
+                     target_frame: str) -> dict[str, Any]:
+        """Pose (T_target_source), markers and aligned cloud of an accepted registration, in the
+        target frame, stamped with the source stamp."""
+        T, options, flavour = result.transformation, self.options, self.flavour
+        messages = {POSE: pose_with_covariance_stamped(
+            T, result.covariance, stamp_ns=stamp_ns, frame_id=target_frame, flavour=flavour)}
+        if options.markers:
+            messages[CORRESPONDENCES] = correspondence_markers(
+                transform_points(result.source_keypoints, T), result.target_keypoints, result.inlier_mask,
+                stamp_ns=stamp_ns, frame_id=target_frame, max_markers=options.max_markers, flavour=flavour)
+        if options.aligned:
+            messages[ALIGNED_POINTS] = encode_pointcloud2(
+                transform_points(source_points, T), stamp_ns=stamp_ns, frame_id=target_frame, flavour=flavour)
+        return messages
+
+    def odometry_step(self, step: OdometryStep, points: np.ndarray, stamp_ns: int, frame_id: str) -> dict[str, Any]:
+        """Messages of one odometry step: nothing for a rejection; odometry (+ /tf) for the first
+        scan and a re-initialisation; plus pose, markers, aligned cloud for an accepted registration."""
+        result = step.result
+        if not (step.accepted or step.reinitialized):
+            return {}
+        messages: dict[str, Any] = {}
+        twist = twist_covariance = None
+        if result is not None:
+            self.pose_covariance = compose_pose_covariance(
+                self.pose_covariance, step.pose @ invert_transform(result.transformation), result.covariance)
+            messages.update(self.registration(result, points, stamp_ns, frame_id))
+            previous = self._previous_stamp_ns
+            if previous is not None and stamp_ns > previous:
+                twist, twist_covariance = twist_of(result.transformation, result.covariance, (stamp_ns - previous) * 1e-9)
+        self._previous_stamp_ns = stamp_ns
+        child = self.options.base_frame or frame_id
+        messages[ODOMETRY] = odometry(
+            step.pose, self.pose_covariance, stamp_ns=stamp_ns, frame_id=self.options.odom_frame,
+            child_frame_id=child, twist=twist, twist_covariance=twist_covariance, flavour=self.flavour)
+        if self.options.tf:
+            messages[TF] = tf_message([transform_stamped(
+                step.pose, stamp_ns=stamp_ns, frame_id=self.options.odom_frame, child_frame_id=child,
+                flavour=self.flavour)], flavour=self.flavour)
+        return messages
+
+    def diagnostics(self, level: str, text: str, values: dict[str, object], stamp_ns: int,
+                    hardware_id: str = "") -> Any:
+        """/diagnostics message with one status for the input stamped ``stamp_ns``."""
+        return diagnostic_array(DIAGNOSTIC_NAME, level, text, values, stamp_ns=stamp_ns, hardware_id=hardware_id,
+                                flavour=self.flavour)

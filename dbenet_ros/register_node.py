@@ -1,0 +1,363 @@
+"""``dbenet_register``: the ROS 2 registration node (sequential odometry or pair registration).
+
+Modes (parameter ``mode``):
+
+- ``sequential``: subscribes ``points``; registers each scan to the previous accepted scan through
+  :class:`dbenet_core.registration.Odometry` and publishes ``odometry`` (T_odom_base),
+  ``pose`` (T_target_source of the last registration, in the previous scan's frame),
+  ``correspondences``, optional ``aligned_points``, ``/diagnostics`` and ``/tf``.
+- ``pair``: subscribes ``source_points`` and ``target_points``, pairs them by header stamp within
+  ``pair_slop`` and publishes ``pose`` (T_target_source in the target frame, source stamp),
+  ``correspondences``, optional ``aligned_points`` and ``/diagnostics``.
+
+Callbacks only store the newest message in a latest-wins slot; a worker thread registers it, so
+no backlog builds up and overwritten messages are counted as dropped. Every output stamp is the
+input header stamp (wall time is only used for latency figures), so ``use_sim_time`` and bag
+replays behave. A registration that fails a gate is never published as a pose; a message that
+cannot be used (empty, non-finite, missing fields, too large) yields a diagnostic and no pose.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable, MutableMapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from dbenet_core.checkpoints import CheckpointError
+from dbenet_core.features import DescriptorError, cached_model
+from dbenet_core.registration import Odometry, RegistrationError, register
+from dbenet_ros.outputs import (
+    ALIGNED_POINTS,
+    CORRESPONDENCES,
+    DIAGNOSTICS,
+    ODOMETRY,
+    POSE,
+    TF,
+    OutputBuilder,
+    OutputOptions,
+    result_values,
+    step_status,
+)
+from dbenet_ros.params import ParameterError, declare_parameters
+from msg_tools.messages import rclpy_message_class, stamp_ns_of
+from msg_tools.pairing import ApproxTimePairer
+from msg_tools.pointcloud2 import PointCloud2Error, decode_pointcloud2
+
+NODE_NAME = "dbenet_register"
+PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+PROFILE_FILE = "fastdds_large_data.xml"
+QOS_CHECK_PERIOD_S = 1.0
+OUTPUT_DEPTH = 10
+TF_DEPTH = 100
+
+T = TypeVar("T")
+
+
+class InputRejected(ValueError):
+    """A message the node refuses before registration (e.g. more points than ``max_input_points``)."""
+
+
+def large_data_profile() -> Path:
+    """Path of ``config/fastdds_large_data.xml``: the installed share folder, else the source tree."""
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+        installed = Path(get_package_share_directory("dbenet_ros")) / "config" / PROFILE_FILE
+        if installed.is_file():
+            return installed
+    except (ImportError, OSError, PackageNotFoundError, ValueError):
+        pass
+    return Path(__file__).resolve().parents[1] / "config" / PROFILE_FILE
+
+
+def use_large_data_profile(environ: MutableMapping[str, str] = os.environ) -> Path | None:
+    """Point Fast DDS at the large-data profile unless the user chose a profile file already.
+
+    Must run before ``rclpy.init``. Returns the profile set, or None when the user's setting is
+    kept (or the file is missing).
+    """
+    if any(environ.get(name) for name in PROFILE_VARIABLES):
+        return None
+    profile = large_data_profile()
+    if not profile.is_file():
+        return None
+    for name in PROFILE_VARIABLES:
+        environ[name] = str(profile)
+    return profile
+
+
+class LatestSlot(Generic[T]):
+    """A one-item mailbox between callbacks and the worker: ``put`` never blocks and replaces an
+    item the worker has not taken yet (counted in ``dropped``)."""
+
+    def __init__(self) -> None:
+        self._condition = threading.Condition()
+        self._item: T | None = None
+        self._closed = False
+        self.received = 0
+        self.dropped = 0
+
+    def put(self, item: T) -> None:
+        with self._condition:
+            self.received += 1
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self._condition.notify()
+
+    def take(self) -> T | None:
+        """The newest item, waiting for one; None once the slot is closed."""
+        with self._condition:
+            while self._item is None and not self._closed:
+                self._condition.wait()
+            item, self._item = self._item, None
+            return item
+
+    def close(self) -> None:
+        with self._condition:
+            self._closed = True
+            self._condition.notify_all()
+
+
+@dataclass
+class Scan:
+    """One input message, the wall time it arrived (seconds, for latency only) and, once decoded,
+    its points ``[N, 3]`` (metres, message frame)."""
+
+    msg: Any
+    received_at: float
+    points: np.ndarray | None = None
+
+    @property
+    def stamp_ns(self) -> int:
+        return stamp_ns_of(self.msg.header)
+
+    @property
+    def frame_id(self) -> str:
+        return self.msg.header.frame_id
+
+
+def reliability_of_publishers(node: Node, topic: str) -> ReliabilityPolicy | None:
+    """Reliability to subscribe ``topic`` with so that every current publisher matches (as rosbag2 does):
+    RELIABLE when all offer reliable, BEST_EFFORT when any offers best effort, None without publishers."""
+    infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
+    if not infos:
+        return None
+    if all(info.qos_profile.reliability == ReliabilityPolicy.RELIABLE for info in infos):
+        return ReliabilityPolicy.RELIABLE
+    return ReliabilityPolicy.BEST_EFFORT
+
+
+class InputSubscription:
+    """A PointCloud2 subscription with keep-last ``depth`` and the configured reliability.
+
+    With ``auto`` it starts reliable and, every second, re-subscribes when the publishers' QoS
+    calls for another reliability (a reliable reader never matches a best-effort writer).
+    """
+
+    def __init__(self, node: Node, topic: str, callback: Callable[[Any], None], reliability: str, depth: int) -> None:
+        self._node, self._topic, self._callback, self._depth = node, topic, callback, depth
+        self._auto = reliability == "auto"
+        initial = ReliabilityPolicy.BEST_EFFORT if reliability == "best_effort" else ReliabilityPolicy.RELIABLE
+        self.reliability = initial
+        self._subscription = self._subscribe(initial)
+        if self._auto:
+            node.create_timer(QOS_CHECK_PERIOD_S, self.follow_publishers)
+
+    def _subscribe(self, reliability: ReliabilityPolicy) -> Any:
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth, reliability=reliability)
+        pointcloud2 = rclpy_message_class("sensor_msgs/msg/PointCloud2")
+        return self._node.create_subscription(pointcloud2, self._topic, self._callback, qos)
+
+    def follow_publishers(self) -> None:
+        """Re-subscribe when the publishers' reliability differs from the subscription's."""
+        wanted = reliability_of_publishers(self._node, self._topic)
+        if wanted is None or wanted == self.reliability:
+            return
+        self._node.destroy_subscription(self._subscription)
+        self._subscription = self._subscribe(wanted)
+        self.reliability = wanted
+        self._node.get_logger().info(f"{self._topic}: following the publishers, now {wanted.name.lower()}")
+
+
+class RegisterNode(Node):
+    """The ``dbenet_register`` node; ``node_kwargs`` go to :class:`rclpy.node.Node` (context,
+    parameter_overrides, namespace, cli_args ...)."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.settings, self.config = declare_parameters(self)
+        if self.config.descriptor.name == "dbenet":
+            cached_model(self.config.descriptor.model, self.config.descriptor.device)
+        self._slot: LatestSlot[tuple[Scan, Scan | None]] = LatestSlot()
+        self._processed = 0
+        self._create_publishers()
+        self._inputs = self._create_inputs()
+        self._worker = threading.Thread(target=self._run, name="dbenet_register_worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"mode {self.settings.mode}, preset {self.settings.preset}, descriptor {self.config.descriptor.name}, "
+            f"voxel {self.config.voxel_size} m, input QoS {self.settings.qos_reliability} depth {self.settings.qos_depth}"
+        )
+
+    @property
+    def frames_dropped(self) -> int:
+        """Messages overwritten before the worker took them, plus messages the stamp pairing dropped."""
+        return self._slot.dropped + (self._pairer.dropped if self.settings.mode == "pair" else 0)
+
+    def _create_publishers(self) -> None:
+        settings = self.settings
+        topics = {POSE: "geometry_msgs/msg/PoseWithCovarianceStamped", DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray"}
+        if settings.publish_markers:
+            topics[CORRESPONDENCES] = "visualization_msgs/msg/MarkerArray"
+        if settings.publish_aligned:
+            topics[ALIGNED_POINTS] = "sensor_msgs/msg/PointCloud2"
+        if settings.mode == "sequential":
+            topics[ODOMETRY] = "nav_msgs/msg/Odometry"
+        publish_tf = settings.publish_tf and settings.mode == "sequential"
+        if publish_tf:
+            try:
+                rclpy_message_class("tf2_msgs/msg/TFMessage")
+                topics[TF] = "tf2_msgs/msg/TFMessage"
+            except ImportError:
+                publish_tf = False
+                self.get_logger().warning(
+                    "publish_tf is true but tf2_msgs is not importable (not on PyPI); /tf is not published, "
+                    "the odometry topic carries the same transform"
+                )
+        self._output_publishers = {
+            topic: self.create_publisher(rclpy_message_class(msgtype), topic, TF_DEPTH if topic == TF else OUTPUT_DEPTH)
+            for topic, msgtype in topics.items()
+        }
+        self._outputs = OutputBuilder(OutputOptions(
+            odom_frame=settings.odom_frame, base_frame=settings.base_frame, markers=settings.publish_markers,
+            aligned=settings.publish_aligned, tf=publish_tf, max_markers=settings.max_markers))
+
+    def _publish(self, messages: dict[str, Any]) -> None:
+        for topic, msg in messages.items():
+            self._output_publishers[topic].publish(msg)
+
+    def _create_inputs(self) -> list[InputSubscription]:
+        settings = self.settings
+
+        def subscribe(topic: str, callback: Callable[[Any], None]) -> InputSubscription:
+            return InputSubscription(self, topic, callback, settings.qos_reliability, settings.qos_depth)
+
+        if settings.mode == "sequential":
+            self._odometry = Odometry(self.config, settings.max_consecutive_rejections)
+            return [subscribe("points", lambda msg: self._slot.put((Scan(msg, time.monotonic()), None)))]
+        self._pairer = ApproxTimePairer(settings.pair_slop)
+        return [
+            subscribe("source_points", lambda msg: self._offer_pair(self._pairer.push_source, msg)),
+            subscribe("target_points", lambda msg: self._offer_pair(self._pairer.push_target, msg)),
+        ]
+
+    def _offer_pair(self, push: Callable[[int, Scan], tuple[Scan, Scan] | None], msg: Any) -> None:
+        scan = Scan(msg, time.monotonic())
+        pair = push(scan.stamp_ns, scan)
+        if pair is not None:
+            self._slot.put(pair)
+
+    def destroy_node(self) -> None:
+        """Stop the worker (after the frame in progress), then destroy the node."""
+        self._slot.close()
+        self._worker.join(timeout=30.0)
+        super().destroy_node()
+
+    def _run(self) -> None:
+        while (job := self._slot.take()) is not None:
+            scan, target = job
+            self._processed += 1
+            try:
+                if target is None:
+                    self._process_scan(scan)
+                else:
+                    self._process_pair(scan, target)
+            except (InputRejected, PointCloud2Error, RegistrationError) as err:
+                self._report(scan, "ERROR", f"input refused: {err}", {})
+            except Exception as err:  # noqa: BLE001 - one frame's failure must not stop the node
+                self.get_logger().error(f"registration failed: {err}\n{traceback.format_exc()}")
+                self._report(scan, "ERROR", f"registration failed: {type(err).__name__}: {err}", {})
+
+    def _points_of(self, scan: Scan) -> np.ndarray:
+        """Decoded points of ``scan``; messages over ``max_input_points`` are refused before decoding."""
+        msg = scan.msg
+        num_points = int(msg.width) * int(msg.height)
+        if num_points > self.settings.max_input_points:
+            raise InputRejected(
+                f"{num_points} points in the message, more than max_input_points={self.settings.max_input_points}"
+            )
+        scan.points = decode_pointcloud2(msg).xyz
+        return scan.points
+
+    def _process_scan(self, scan: Scan) -> None:
+        points = self._points_of(scan)
+        step = self._odometry.register_frame(points)
+        self._publish(self._outputs.odometry_step(step, points, scan.stamp_ns, scan.frame_id))
+        values = {} if step.result is None else result_values(step.result)
+        values["consecutive_rejections"] = step.consecutive_rejections
+        self._report(scan, *step_status(step, self.settings.max_consecutive_rejections), values)
+
+    def _process_pair(self, source: Scan, target: Scan) -> None:
+        result = register(self._points_of(source), self._points_of(target), self.config)
+        values = {**result_values(result), "target_stamp_ns": target.stamp_ns}
+        if result.accepted:
+            self._publish(self._outputs.registration(result, source.points, source.stamp_ns, target.frame_id))
+            self._report(source, "OK", "accepted", values)
+        else:
+            self._report(source, "WARN", f"rejected ({result.reason})", values)
+
+    def _report(self, scan: Scan, level: str, text: str, values: dict[str, object]) -> None:
+        counters = {
+            "frames_received": self._slot.received,
+            "frames_processed": self._processed,
+            "frames_dropped": self.frames_dropped,
+            "latency_ms": 1000.0 * (time.monotonic() - scan.received_at),
+            "stamp_ns": scan.stamp_ns,
+        }
+        self._publish({DIAGNOSTICS: self._outputs.diagnostics(
+            level, text, {**values, **counters}, scan.stamp_ns, self.get_fully_qualified_name())})
+        if level != "OK":
+            self.get_logger().warning(f"stamp {scan.stamp_ns}: {text}")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run ``dbenet_register`` until shut down (Ctrl-C / SIGTERM); ROS arguments via ``--ros-args``."""
+    profile = use_large_data_profile()
+    rclpy.init(args=args)
+    logger = rclpy.logging.get_logger(NODE_NAME)
+    try:
+        node = RegisterNode()
+    except (ParameterError, ParameterException, CheckpointError, DescriptorError) as err:
+        logger.fatal(f"{err} (see docs/ROS.md; descriptor:=fpfh needs no weights)")
+        rclpy.try_shutdown()
+        return 2
+    if profile is not None:
+        logger.info(f"Fast DDS profile for large data: {profile}")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

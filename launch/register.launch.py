@@ -1,0 +1,44 @@
+"""Launch dbenet_register with the shipped parameters and the large-data Fast DDS profile.
+
+    ros2 launch dbenet_ros register.launch.py points:=/kitti/velo/pointcloud
+    ros2 launch dbenet_ros register.launch.py mode:=pair params_file:=/path/to/params.yaml
+"""
+
+from pathlib import Path
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
+from launch.substitutions import EnvironmentVariable, LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def generate_launch_description() -> LaunchDescription:
+    share = Path(get_package_share_directory("dbenet_ros"))
+    profile = str(share / "config" / "fastdds_large_data.xml")
+    return LaunchDescription([
+        DeclareLaunchArgument("params_file", default_value=str(share / "config" / "register_node.yaml"),
+                              description="ROS 2 parameters file of dbenet_register"),
+        DeclareLaunchArgument("mode", default_value="sequential", description="sequential or pair"),
+        DeclareLaunchArgument("points", default_value="points", description="input cloud topic (sequential mode)"),
+        DeclareLaunchArgument("source_points", default_value="source_points", description="pair mode source topic"),
+        DeclareLaunchArgument("target_points", default_value="target_points", description="pair mode target topic"),
+        DeclareLaunchArgument("use_sim_time", default_value="false", description="follow /clock (bag replay)"),
+        SetEnvironmentVariable("FASTRTPS_DEFAULT_PROFILES_FILE",
+                               EnvironmentVariable("FASTRTPS_DEFAULT_PROFILES_FILE", default_value=profile)),
+        Node(
+            package="dbenet_ros",
+            executable="register_node",
+            name="dbenet_register",
+            output="screen",
+            parameters=[
+                LaunchConfiguration("params_file"),
+                {"mode": LaunchConfiguration("mode"), "use_sim_time": LaunchConfiguration("use_sim_time")},
+            ],
+            remappings=[
+                ("points", LaunchConfiguration("points")),
+                ("source_points", LaunchConfiguration("source_points")),
+                ("target_points", LaunchConfiguration("target_points")),
+            ],
+        ),
+    ])

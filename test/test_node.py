@@ -1,0 +1,337 @@
+"""dbenet_register with real rclpy and DDS: an in-process node, driven and watched by a probe node."""
+
+from __future__ import annotations
+
+import os
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import math  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from xml.etree import ElementTree  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import yaml  # noqa: E402
+import rclpy  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
+
+from dbenet_core import config as core_config  # noqa: E402
+from dbenet_core.checkpoints import CheckpointError  # noqa: E402
+from dbenet_core.geometry import transform_errors  # noqa: E402
+from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
+from dbenet_core.synthetic import generate_drive  # noqa: E402
+from dbenet_ros.params import CONFIG_PARAMETERS, ParameterError, preset_parameter_values, registration_config  # noqa: E402
+from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
+from dbenet_ros.register_node import PROFILE_VARIABLES, RegisterNode, use_large_data_profile  # noqa: E402
+from msg_tools.messages import stamp_ns_of  # noqa: E402
+from msg_tools.pointcloud2 import encode_pointcloud2  # noqa: E402
+from msg_tools.poses import pose_msg_to_matrix  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+DOMAIN_ID = 63
+FRAME = "velo_link"
+START_NS = 1_700_000_000 * 10**9
+NUM_SCANS = 15
+WAIT_S = 60.0
+FAST = {"descriptor": "fpfh", "voxel_size": 0.5, "max_range": 50.0}
+REFINED = {**FAST, "refine": "point_to_plane"}
+OUTPUTS = {
+    "odometry": "nav_msgs/msg/Odometry",
+    "pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "correspondences": "visualization_msgs/msg/MarkerArray",
+    "aligned_points": "sensor_msgs/msg/PointCloud2",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+INPUTS = ("points", "source_points", "target_points")
+
+
+@pytest.fixture(scope="module")
+def context() -> Iterator[rclpy.Context]:
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    yield ctx
+    rclpy.shutdown(context=ctx)
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """A short synthetic drive, each scan thinned to a third of its points to keep DDS traffic small."""
+    synthetic = generate_drive(num_scans=NUM_SCANS, seed=3)
+    synthetic.scans = [scan[::3, :3] for scan in synthetic.scans]
+    return synthetic
+
+
+def stamp_of(drive, index: int) -> int:
+    return START_NS + round(float(drive.times[index]) * 1e9)
+
+
+class Probe:
+    """The test's side of the graph: publishers of the node's inputs, a recorder of its outputs."""
+
+    def __init__(self, context: rclpy.Context, input_reliability: ReliabilityPolicy) -> None:
+        self.node = rclpy.create_node("dbenet_test_probe", context=context)
+        self.recorder = TopicRecorder(self.node, OUTPUTS)
+        qos = QoSProfile(depth=10, reliability=input_reliability)
+        self.publishers = {topic: self.node.create_publisher(PointCloud2, topic, qos) for topic in INPUTS}
+
+    def publish(self, topic: str, points: np.ndarray, stamp_ns: int, frame_id: str = FRAME) -> None:
+        self.publishers[topic].publish(encode_pointcloud2(points, stamp_ns=stamp_ns, frame_id=frame_id))
+
+    def outputs(self, topic: str) -> list:
+        return self.recorder.messages(topic)
+
+    def stamps(self, topic: str) -> list[int]:
+        return [stamp_ns_of(msg.header) for msg in self.outputs(topic)]
+
+    def status_for(self, stamp_ns: int):
+        """The node's diagnostic status for the input stamped ``stamp_ns``, or None (yet)."""
+        for msg in self.outputs("/diagnostics"):
+            if stamp_ns_of(msg.header) == stamp_ns:
+                return msg.status[0]
+        return None
+
+    def wait_status(self, stamp_ns: int):
+        assert wait_until(lambda: self.status_for(stamp_ns) is not None, WAIT_S), f"no diagnostics for {stamp_ns}"
+        return self.status_for(stamp_ns)
+
+
+def level_of(status) -> int:
+    return status.level[0] if isinstance(status.level, bytes) else int(status.level)
+
+
+def values_of(status) -> dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
+
+
+@contextmanager
+def running(context: rclpy.Context, *, input_reliability=ReliabilityPolicy.RELIABLE, **parameters) -> Iterator[tuple[RegisterNode, Probe]]:
+    """A RegisterNode with ``parameters`` and a probe, both spinning, connected both ways."""
+    node = RegisterNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()])
+    probe = Probe(context, input_reliability)
+    try:
+        with BackgroundSpinner([node, probe.node], context=context):
+            topics = ("points",) if node.settings.mode == "sequential" else ("source_points", "target_points")
+            inputs = [probe.publishers[t] for t in topics]
+            outputs = [probe.recorder.subscriptions[list(OUTPUTS).index(t)] for t in ("pose", "/diagnostics")]
+            if input_reliability == ReliabilityPolicy.RELIABLE:
+                assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in inputs), 10.0)
+            assert wait_until(lambda: all(s.get_publisher_count() > 0 for s in outputs), 10.0)
+            yield node, probe
+    finally:
+        probe.node.destroy_node()
+        node.destroy_node()
+
+
+def test_sequential_mode_follows_a_synthetic_drive_with_sim_time(context, drive) -> None:
+    stamps = [stamp_of(drive, i) for i in range(NUM_SCANS)]
+    with running(context, use_sim_time=True, **REFINED) as (node, probe):
+        for index, stamp in enumerate(stamps):
+            probe.publish("points", drive.scans[index], stamp)
+            assert level_of(probe.wait_status(stamp)) == 0, values_of(probe.status_for(stamp))
+        assert wait_until(lambda: len(probe.outputs("odometry")) == NUM_SCANS, 5.0)
+        odometry = probe.outputs("odometry")
+
+    assert probe.stamps("odometry") == stamps
+    assert probe.stamps("pose") == stamps[1:]
+    assert all(msg.header.frame_id == "odom" and msg.child_frame_id == FRAME for msg in odometry)
+    estimate = np.array([pose_msg_to_matrix(msg.pose.pose) for msg in odometry])
+    truth = np.linalg.inv(drive.poses[0]) @ drive.poses
+    ate = absolute_trajectory_error(estimate, truth)
+    assert ate.rmse < 0.3, f"ATE RMSE {ate.rmse:.3f} m over {np.linalg.norm(truth[-1][:3, 3]):.1f} m"
+    variances = np.array([np.diag(np.reshape(msg.pose.covariance, (6, 6))) for msg in odometry])
+    assert (variances > 0).all()
+    assert (np.diff(variances[:, 0]) >= 0).all(), "the position variance accumulates along the drive"
+    assert all(msg.twist.twist.linear.x > 1.0 for msg in odometry[1:]), "the car drives forward at several m/s"
+    markers = probe.outputs("correspondences")
+    assert markers and all(m.header.frame_id == FRAME for array in markers for m in array.markers)
+    assert any(len(m.points) > 0 for array in markers for m in array.markers)
+
+
+def test_pair_mode_returns_the_known_transform_in_the_target_frame(context, drive) -> None:
+    source_index = 4
+    truth = np.linalg.inv(drive.poses[0]) @ drive.poses[source_index]
+    target_stamp = START_NS
+    with running(context, mode="pair", publish_aligned=True, pair_slop=0.05, **REFINED) as (
+        node, probe,
+    ):
+        probe.publish("target_points", drive.scans[0], target_stamp, "target_frame")
+        probe.publish("source_points", drive.scans[source_index], target_stamp + 20_000_000, "source_frame")
+        probe.publish("source_points", drive.scans[source_index], target_stamp + 5 * 10**9, "lonely")
+        assert wait_until(lambda: len(probe.outputs("pose")) == 1, WAIT_S)
+        assert wait_until(lambda: len(probe.outputs("aligned_points")) == 1, 5.0)
+        time.sleep(1.0)
+        status = probe.status_for(target_stamp + 20_000_000)
+        poses = probe.outputs("pose")
+
+    assert len(poses) == 1, "the source without a target within pair_slop is not registered"
+    pose = poses[0]
+    assert pose.header.frame_id == "target_frame"
+    assert stamp_ns_of(pose.header) == target_stamp + 20_000_000
+    rotation_error, translation_error = transform_errors(pose_msg_to_matrix(pose.pose.pose), truth)
+    assert translation_error < 0.2 and rotation_error < 1.0, (translation_error, rotation_error)
+    assert np.linalg.eigvalsh(np.reshape(pose.pose.covariance, (6, 6))).min() > 0
+    assert level_of(status) == 0 and int(values_of(status)["inliers"]) > 0
+    aligned = probe.outputs("aligned_points")[0]
+    assert aligned.header.frame_id == "target_frame" and aligned.width == len(drive.scans[source_index])
+    assert probe.outputs("correspondences")[0].markers[0].header.frame_id == "target_frame"
+
+
+def _cloud_without_z(num_points: int, stamp_ns: int) -> PointCloud2:
+    msg = encode_pointcloud2(np.zeros((num_points, 3), np.float32), stamp_ns=stamp_ns, frame_id=FRAME)
+    msg.fields = [PointField(name=name, offset=4 * k, datatype=PointField.FLOAT32, count=1) for k, name in enumerate("xy")]
+    msg.point_step, msg.row_step = 8, 8 * num_points
+    msg.data = msg.data[: 8 * num_points]
+    return msg
+
+
+def test_bad_messages_give_diagnostics_and_no_pose_and_the_node_goes_on(context, drive) -> None:
+    rng = np.random.default_rng(0)
+    bad = {
+        "empty": np.zeros((0, 3), np.float32),
+        "all NaN": np.full((5000, 3), np.nan, np.float32),
+        "one point": np.ones((1, 3), np.float32),
+        "two million points": rng.uniform(-50, 50, (2_000_000, 3)).astype(np.float32),
+    }
+    first, last = START_NS, START_NS + 10 * 10**9
+    with running(context, **FAST) as (node, probe):
+        probe.publish("points", drive.scans[0], first)
+        probe.wait_status(first)
+        levels = {}
+        for k, (name, points) in enumerate(bad.items(), start=1):
+            stamp = first + k * 10**9
+            probe.publish("points", points, stamp)
+            levels[name] = probe.wait_status(stamp)
+        missing_stamp = first + 9 * 10**9
+        probe.publishers["points"].publish(_cloud_without_z(100, missing_stamp))
+        levels["missing z"] = probe.wait_status(missing_stamp)
+        probe.publish("points", drive.scans[1], last)
+        final = probe.wait_status(last)
+
+    for name, status in levels.items():
+        assert level_of(status) == 2, (name, status.message)
+    assert "max_input_points" in levels["two million points"].message
+    assert "missing field" in levels["missing z"].message
+    assert probe.stamps("odometry") == [first, last], "no odometry for a bad message"
+    assert probe.stamps("pose") == [last], "no pose for a bad message; the next good scan registers"
+    assert level_of(final) == 0
+
+
+def test_a_30hz_burst_drops_frames_instead_of_queueing_them(context, drive) -> None:
+    stamps = [START_NS + k * 33_333_333 for k in range(45)]
+    with running(context, **FAST) as (node, probe):
+        for stamp in stamps:
+            probe.publish("points", drive.scans[0], stamp)
+            time.sleep(1.0 / 30.0)
+        last = probe.wait_status(stamps[-1])
+        time.sleep(1.0)
+        processed = probe.stamps("odometry")
+
+    values = values_of(last)
+    received, dropped = int(values["frames_received"]), int(values["frames_dropped"])
+    assert processed[-1] == stamps[-1], "the newest scan is processed, not a backlog of old ones"
+    assert processed == sorted(processed) and len(processed) == int(values["frames_processed"])
+    assert dropped > 0 and len(processed) + dropped == received
+    assert len(processed) < len(stamps)
+
+
+def test_rejections_publish_no_pose_then_error_and_reinitialise(context, drive) -> None:
+    stamps = [stamp_of(drive, i) for i in range(5)]
+    with running(context, min_inliers=10**7, max_consecutive_rejections=2, **FAST) as (node, probe):
+        statuses = []
+        for index, stamp in enumerate(stamps):
+            probe.publish("points", drive.scans[index], stamp)
+            statuses.append(probe.wait_status(stamp))
+
+    assert [level_of(s) for s in statuses] == [0, 1, 2, 1, 1]
+    assert "min_inliers" in statuses[1].message and "re-initialising" in statuses[2].message
+    assert "re-initialised" in statuses[3].message
+    assert probe.stamps("pose") == []
+    assert probe.stamps("odometry") == [stamps[0], stamps[3]]
+
+
+def test_qos_auto_follows_a_best_effort_publisher(context, drive) -> None:
+    with running(context, input_reliability=ReliabilityPolicy.BEST_EFFORT, qos_reliability="auto", **FAST) as (
+        node, probe,
+    ):
+        subscription = node._inputs[0]
+        assert wait_until(lambda: subscription.reliability == ReliabilityPolicy.BEST_EFFORT, 10.0)
+        assert wait_until(lambda: probe.publishers["points"].get_subscription_count() > 0, 10.0)
+        probe.publish("points", drive.scans[0], START_NS)
+        assert probe.wait_status(START_NS) is not None
+
+
+def test_a_reliable_subscription_does_not_match_a_best_effort_publisher(context) -> None:
+    with running(context, input_reliability=ReliabilityPolicy.BEST_EFFORT, **FAST) as (node, probe):
+        time.sleep(1.0)
+        assert probe.publishers["points"].get_subscription_count() == 0
+
+
+def test_parameters_load_from_the_shipped_params_file(context) -> None:
+    params_file = REPO / "config" / "register_node.yaml"
+    values = yaml.safe_load(params_file.read_text())["dbenet_register"]["ros__parameters"]
+    node = RegisterNode(context=context, cli_args=["--ros-args", "--params-file", str(params_file),
+                                                   "-p", "descriptor:=fpfh"])
+    try:
+        for name, value in values.items():
+            assert node.get_parameter(name).value == value, name
+        assert node.config.descriptor.name == "fpfh", "-p after the params file overrides the preset"
+        registration_values = {k: v for k, v in values.items() if k in {spec.name for spec in CONFIG_PARAMETERS}}
+        registration_values["descriptor"] = "fpfh"
+        assert node.config == registration_config(values["preset"], registration_values)
+        assert node.settings.mode == values["mode"] and node.settings.qos_depth == values["qos_depth"]
+        voxel, depth = node.describe_parameters(["voxel_size", "qos_depth"])
+        assert voxel.description and voxel.read_only and voxel.floating_point_range[0].from_value > 0
+        assert depth.integer_range[0].from_value == 1 and depth.integer_range[0].to_value == 5
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize(("name", "value"), [("voxel_size", -1.0), ("qos_depth", 50), ("descriptor", "sift")])
+def test_out_of_range_parameters_refuse_to_start(context, name, value) -> None:
+    with pytest.raises((ParameterError, rclpy.exceptions.ParameterException)):
+        RegisterNode(context=context, parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_the_dbenet_descriptor_without_weights_refuses_to_start(context, tmp_path) -> None:
+    missing = str(tmp_path / "no_such_model.safetensors")
+    with pytest.raises(CheckpointError, match="not found"):
+        RegisterNode(context=context, parameter_overrides=[Parameter("descriptor", value="dbenet"),
+                                                           Parameter("model", value=missing)])
+
+
+def test_the_large_data_profile_is_used_unless_the_user_chose_one() -> None:
+    environment: dict[str, str] = {}
+    profile = use_large_data_profile(environment)
+    assert profile.name == "fastdds_large_data.xml" and profile.is_file()
+    assert environment == {name: str(profile) for name in PROFILE_VARIABLES}
+    chosen = {"FASTDDS_DEFAULT_PROFILES_FILE": "/etc/my_profile.xml"}
+    assert use_large_data_profile(chosen) is None and chosen == {"FASTDDS_DEFAULT_PROFILES_FILE": "/etc/my_profile.xml"}
+    segment = ElementTree.parse(profile).getroot().find(".//{*}transport_descriptor/{*}segment_size")
+    assert int(segment.text) == 16 * 1024 * 1024
+
+
+def test_the_launch_file_is_valid_python_with_a_launch_description() -> None:
+    source = (REPO / "launch" / "register.launch.py").read_text()
+    compile(source, "register.launch.py", "exec")
+    assert "def generate_launch_description()" in source and 'executable="register_node"' in source
+
+
+def test_parameter_defaults_come_from_the_preset() -> None:
+    outdoor = core_config.preset("outdoor")
+    assert registration_config("outdoor", {}) == outdoor
+    values = preset_parameter_values("outdoor")
+    assert values["ransac_distance"] == pytest.approx(outdoor.ransac_distance)
+    assert values["max_points"] == 0 and values["max_range"] == outdoor.voxel.max_range
+    coarse = preset_parameter_values("indoor", voxel_size=0.05)
+    assert coarse["ransac_distance"] == pytest.approx(core_config.preset("indoor").ransac.distance_factor * 0.05)
+    config = registration_config("indoor", {"voxel_size": 0.1, "ransac_distance": 0.3, "max_points": 5000})
+    assert config.ransac_distance == pytest.approx(0.3) and config.voxel.max_points == 5000
+    assert math.isinf(registration_config("indoor", {}).gates.max_translation)
+    with pytest.raises(ParameterError, match="unknown registration parameter"):
+        registration_config("outdoor", {"voxel": 1.0})

@@ -1,0 +1,115 @@
+"""replay: offline odometry over bags written by kitti2bag (real KITTI scans and a synthetic drive)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dbenet_core.datasets.kitti import KittiSequence, read_poses
+from dbenet_core.geometry import transform_errors
+from dbenet_core.synthetic import generate_drive, write_kitti_sequence
+from dbenet_ros.replay import main as replay_main
+from msg_tools.bags import iter_messages
+from msg_tools.kitti2bag import convert
+
+KITTI_00_TIMES = "0.000000e+00\n1.036400e-01\n"
+FAST = ["--descriptor", "fpfh", "-p", "voxel_size:=0.5"]
+REFINED = ["--descriptor", "fpfh", "-p", "voxel_size:=0.7", "-p", "refine:=point_to_plane"]
+
+
+def kitti_pair_bag(shared_data: Path, root: Path) -> Path:
+    """The two shared KITTI 00 scans as a KITTI sequence folder (times, calib, poses), then a bag."""
+    source = shared_data / "kitti" / "seq00_000000_000001"
+    sequence_dir = root / "sequences" / "00"
+    (sequence_dir / "velodyne").mkdir(parents=True)
+    for name in ("000000.bin", "000001.bin"):
+        shutil.copyfile(source / name, sequence_dir / "velodyne" / name)
+    (sequence_dir / "times.txt").write_text(KITTI_00_TIMES)
+    shutil.copyfile(source / "calib_Tr_velo_to_cam.txt", sequence_dir / "calib.txt")
+    (root / "poses").mkdir()
+    shutil.copyfile(source / "poses_first2.txt", root / "poses" / "00.txt")
+    bag = root / "kitti00"
+    convert(KittiSequence.from_dir(sequence_dir), bag)
+    return bag
+
+
+def read_icp_reference(path: Path) -> np.ndarray:
+    return np.loadtxt(path, comments="#").reshape(4, 4)
+
+
+def test_replay_of_real_kitti_scans_writes_every_output_and_matches_icp(shared_data: Path, tmp_path: Path) -> None:
+    bag = kitti_pair_bag(shared_data, tmp_path / "kitti")
+    out = tmp_path / "out"
+    assert replay_main([str(bag), "--out", str(out), *REFINED]) == 0
+
+    estimate = read_poses(out / "trajectory_kitti.txt")
+    assert len(estimate) == 2 and np.allclose(estimate[0], np.eye(4))
+    reference = read_icp_reference(shared_data / "kitti" / "seq00_000000_000001" / "T_velo1_to_velo0_icp.txt")
+    rotation_error, translation_error = transform_errors(np.linalg.inv(estimate[0]) @ estimate[1], reference)
+    assert translation_error < 0.3 and rotation_error < 1.0, (translation_error, rotation_error)
+
+    tum = np.loadtxt(out / "trajectory_tum.txt")
+    assert tum.shape == (2, 8) and tum[1, 0] == pytest.approx(0.10364)
+    assert np.allclose(tum[1, 1:4], estimate[1][:3, 3], atol=1e-6)
+    assert (out / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["topic"] == "/kitti/velo/pointcloud"
+    assert metrics["counts"]["frames"] == 2 and metrics["counts"]["accepted"] == 1
+    assert metrics["ground_truth"] == "bag topic /kitti/ground_truth/pose"
+    assert metrics["rpe_translation_m"]["count"] == 1 and metrics["rpe_translation_m"]["rmse"] < 0.5
+    assert 0 < metrics["latency"]["p50_ms"] <= metrics["latency"]["max_ms"]
+
+    topics = [topic for topic, _, _, _ in iter_messages(out / "bag")]
+    assert {name: topics.count(name) for name in set(topics)} == {
+        "/odometry": 2, "/tf": 2, "/pose": 1, "/correspondences": 1, "/diagnostics": 2,
+    }
+    odometry = [msg for topic, _, _, msg in iter_messages(out / "bag", ["/odometry"])]
+    assert odometry[1].header.frame_id == "odom" and odometry[1].child_frame_id == "velo_link"
+    assert np.diag(odometry[1].pose.covariance.reshape(6, 6)).min() > 0
+
+
+@pytest.fixture(scope="module")
+def synthetic_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """An 8-scan synthetic drive through the KITTI writer and kitti2bag: (bag, sequence folder)."""
+    root = tmp_path_factory.mktemp("synthetic_kitti")
+    sequence = write_kitti_sequence(generate_drive(num_scans=8, seed=5), root)
+    bag = root / "drive"
+    convert(sequence, bag)
+    return bag, sequence.sequence_dir
+
+
+def test_replay_selection_and_a_ground_truth_file_agree_with_the_bag_ground_truth(synthetic_bag, tmp_path: Path) -> None:
+    bag, sequence_dir = synthetic_bag
+    from_bag, from_file = tmp_path / "from_bag", tmp_path / "from_file"
+    assert replay_main([str(bag), "--out", str(from_bag), "--every", "2", *FAST]) == 0
+    poses_file = sequence_dir.parent.parent / "poses" / "00.txt"
+    assert replay_main([str(bag), "--out", str(from_file), "--every", "2", "--gt", str(poses_file),
+                        "--calib", str(sequence_dir / "calib.txt"), *FAST]) == 0
+
+    bag_metrics = json.loads((from_bag / "metrics.json").read_text())
+    file_metrics = json.loads((from_file / "metrics.json").read_text())
+    assert bag_metrics["counts"]["frames"] == 4 and bag_metrics["counts"]["accepted"] == 3
+    assert file_metrics["ground_truth"] == "file"
+    assert bag_metrics["ate_m"]["rmse"] == pytest.approx(file_metrics["ate_m"]["rmse"], abs=1e-6)
+    assert bag_metrics["ate_m"]["rmse"] < 0.3 and bag_metrics["rpe_rotation_deg"]["max"] < 1.0
+    stamps = np.loadtxt(from_bag / "trajectory_tum.txt")[:, 0]
+    assert np.allclose(np.diff(stamps), 0.2, atol=1e-6), "every second scan of a 10 Hz drive"
+
+
+def test_replay_refuses_bad_inputs_with_a_message(synthetic_bag, tmp_path: Path, capsys) -> None:
+    bag, _ = synthetic_bag
+    assert replay_main([str(tmp_path / "missing"), "--out", str(tmp_path / "a")]) == 1
+    assert "bag not found" in capsys.readouterr().err
+    assert replay_main([str(bag), "--out", str(tmp_path / "b"), "--topic", "/kitti/ground_truth/pose"]) == 1
+    assert "not a PointCloud2 topic" in capsys.readouterr().err
+    (tmp_path / "c" / "bag").mkdir(parents=True)
+    assert replay_main([str(bag), "--out", str(tmp_path / "c"), *FAST]) == 1
+    assert "already exists" in capsys.readouterr().err
+    assert replay_main([str(bag), "--out", str(tmp_path / "d"), "--descriptor", "sift"]) == 1
+    assert "descriptor" in capsys.readouterr().err
+    assert replay_main([str(bag), "--out", str(tmp_path / "e"), "-p", "voxel_size=0.5"]) == 1
+    assert "NAME:=VALUE" in capsys.readouterr().err

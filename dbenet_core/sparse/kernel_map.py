@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .errors import SparseTensorError
+from dbenet_core.sparse.errors import SparseTensorError
 
 DENSE_TABLE_FACTOR = 16
 _MAX_LATTICE_CELLS = 1 << 62

@@ -1,0 +1,82 @@
+"""Typed configuration of the DBENet / FCGF networks (architecture and input conditioning)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+Variant = Literal["dbenet", "fcgf"]
+VARIANTS = ("dbenet", "fcgf")
+
+# 80th percentile of KPConv neighbourhood sizes per layer (calibrate_neighbor_limits), measured on
+# 3DMatch redkitchen fragments 0 / 5 and the GeoTransformer demo pair (dl 0.025 m), and on KITTI
+# sequence 00 scans 0 / 1 (dl 0.3 m).
+INDOOR_NEIGHBOR_LIMITS = [36, 36, 36, 37]
+OUTDOOR_NEIGHBOR_LIMITS = [24, 26, 27, 28]
+
+
+class ModelConfigError(ValueError):
+    """A model configuration that cannot describe a network (bad variant, sizes or limits)."""
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of DBENet (``variant="dbenet"``) or its SFCN-only FCGF variant (``"fcgf"``).
+
+    ``voxel_size`` and ``kp_first_subsampling_dl`` are metres. KPConv layer l works at
+    dl_l = kp_first_subsampling_dl * 2**l with convolution radius kp_conv_radius * dl_l and kernel
+    point extent kp_extent * dl_l; ``neighbor_limits`` holds one neighbour limit per KPConv layer.
+    BatchNorm momenta follow torch's convention (as MinkowskiEngine passes them through).
+    """
+
+    variant: Variant = "dbenet"
+    voxel_size: float = 0.025
+    conv1_kernel_size: int = 5
+    in_channels: int = 1
+    out_channels: int = 32
+    bn_momentum: float = 0.05
+    kp_first_subsampling_dl: float = 0.025
+    kp_bn_momentum: float = 0.02
+    neighbor_limits: list[int] = field(default_factory=lambda: list(INDOOR_NEIGHBOR_LIMITS))
+    kp_conv_radius: float = 2.5
+    kp_extent: float = 2.0
+    kp_out_channels: int = 128
+    attention_head_channels: int = 128
+    feedforward_mult: int = 4
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ModelConfigError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
+        for name in ("voxel_size", "kp_first_subsampling_dl", "kp_conv_radius", "kp_extent"):
+            if not getattr(self, name) > 0:
+                raise ModelConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.conv1_kernel_size < 1 or self.conv1_kernel_size % 2 == 0:
+            raise ModelConfigError(f"conv1_kernel_size must be odd and positive, got {self.conv1_kernel_size}")
+        if len(self.neighbor_limits) != 4 or min(self.neighbor_limits) < 1:
+            raise ModelConfigError(f"neighbor_limits must be 4 positive counts, got {self.neighbor_limits}")
+        self.neighbor_limits = [int(n) for n in self.neighbor_limits]
+
+    @classmethod
+    def indoor(cls, variant: Variant = "dbenet") -> "ModelConfig":
+        """3DMatch-like depth fragments: voxel 0.025 m, KPConv dl 0.025 m."""
+        return cls(variant=variant, voxel_size=0.025, kp_first_subsampling_dl=0.025,
+                   neighbor_limits=list(INDOOR_NEIGHBOR_LIMITS))
+
+    @classmethod
+    def outdoor(cls, variant: Variant = "dbenet") -> "ModelConfig":
+        """KITTI-like LiDAR scans: voxel 0.3 m, KPConv dl 0.3 m (the indoor ratio dl / voxel = 1)."""
+        return cls(variant=variant, voxel_size=0.3, kp_first_subsampling_dl=0.3,
+                   neighbor_limits=list(OUTDOOR_NEIGHBOR_LIMITS))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        """Build from a dict such as :meth:`to_dict`'s; unknown keys raise :class:`ModelConfigError`."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ModelConfigError(f"unknown model configuration keys {sorted(unknown)}")
+        return cls(**data)

@@ -113,7 +113,9 @@ def _read_metadata(json_path: Path) -> dict[str, Any]:
 
 
 def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> FCGF:
-    """The network of a shipped model name (``indoor``, ``outdoor``) or of a checkpoint path, in eval mode."""
+    """The network of a shipped model name (``indoor``, ``outdoor``) or of a checkpoint path, in eval
+    mode on ``device``. Raises :class:`CheckpointError` for an unknown or unavailable device."""
+    device = validate_device(device)
     if str(name_or_path) in SHIPPED_MODELS:
         weights_path, json_path = _paths(WEIGHTS_DIR / str(name_or_path))
         if not weights_path.is_file():
@@ -142,6 +144,21 @@ def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> 
                               f"unexpected {unexpected}, mismatched shapes {sorted(mismatched)}")
     model.load_state_dict({k: t.to(expected[k].dtype) for k, t in tensors.items()})
     return model.to(device).eval()
+
+
+def validate_device(device: str | torch.device) -> torch.device:
+    """``device`` parsed as a :class:`torch.device`; raises :class:`CheckpointError` when the name is
+    not a device or names CUDA on a machine where CUDA is not available."""
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise CheckpointError(f"{device!r} is not a torch device (e.g. 'cpu', 'cuda', 'cuda:0'): {error}") from None
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            raise CheckpointError(f"device {device!r} asks for CUDA, which this machine / torch build lacks; use 'cpu'")
+        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
+            raise CheckpointError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) are visible")
+    return parsed
 
 
 def _read_pth(path: Path, allow_unsafe_pickle: bool) -> dict[str, torch.Tensor]:

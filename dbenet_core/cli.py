@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig, preset, with_voxel_size
+from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 
 if TYPE_CHECKING:
     from dbenet_core.evaluation import BenchmarkReport
@@ -111,8 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     pairs = evaluation.add_parser("pairs", help="a list of 'SOURCE TARGET GROUND_TRUTH' rows")
     pairs.add_argument("list", help="text file, one pair per line; paths relative to the file")
-    pairs.add_argument("--max-rotation-error", type=float, default=15.0, help="degrees, success threshold")
-    pairs.add_argument("--max-translation-error", type=float, default=0.3, help="metres, success threshold")
+    pairs.add_argument("--max-rotation-error", type=float, default=PAIR_MAX_ROTATION_DEG,
+                       help=f"degrees, success threshold (default {PAIR_MAX_ROTATION_DEG:g})")
+    pairs.add_argument("--max-translation-error", type=float, default=PAIR_MAX_TRANSLATION,
+                       help=f"metres, success threshold (default {PAIR_MAX_TRANSLATION:g})")
     _add_pipeline_arguments(pairs, default_preset="indoor")
     _add_report_arguments(pairs, _eval_pairs)
 

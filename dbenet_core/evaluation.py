@@ -22,6 +22,8 @@ from dbenet_core.datasets.threedmatch import ThreeDMatchError, ThreeDMatchTest
 from dbenet_core.geometry import invert_transform, transform_errors
 from dbenet_core.io import PointCloudIOError, read_points, read_transform
 from dbenet_core.metrics import (
+    PAIR_MAX_ROTATION_DEG,
+    PAIR_MAX_TRANSLATION,
     PairOutcome,
     feature_match_recall,
     inlier_ratio,
@@ -30,6 +32,7 @@ from dbenet_core.metrics import (
     registration_recall,
     threedmatch_rmse_squared,
 )
+from dbenet_core.matching import correspondences
 from dbenet_core.registration import Features, RegistrationResult, compute_features, register
 
 
@@ -96,11 +99,13 @@ def evaluate_3dmatch(
     max_pairs: int | None = None,
     progress: bool = True,
 ) -> BenchmarkReport:
-    """3DMatch / 3DLoMatch: per scene FMR (IR > 5 %), IR (matches within 10 cm under GT) over all
-    pairs, RR (gt.info RMSE proxy <= 0.2 m) over non-consecutive pairs; summaries average the scenes.
+    """3DMatch / 3DLoMatch: per scene FMR (IR > 5 %), IR (matches within 10 cm under GT; one-way
+    nearest neighbours source -> target over the sampled keypoints, the FCGF protocol, whatever
+    ``config.match.mutual`` says; registration keeps the configured matching) over all pairs, RR (gt.info RMSE proxy <= 0.2 m) over non-consecutive pairs; summaries average the scenes.
     ``num_keypoints`` random keypoints (seeded) per fragment; ``max_pairs`` caps pairs per scene."""
     dataset = ThreeDMatchTest(root, benchmark)
     config = config.replace(match=dataclasses.replace(config.match, num_keypoints=num_keypoints))
+    one_way = dataclasses.replace(config.match, mutual=False)
     chosen = dataset.scenes if scenes is None else scenes
     unknown = sorted(set(chosen) - set(dataset.scenes))
     if unknown:
@@ -116,12 +121,14 @@ def evaluate_3dmatch(
             for index in (pair.i, pair.j):
                 if index not in features:
                     features[index] = compute_features(dataset.fragment(scene, index), config, f"{scene} cloud_bin_{index}")
-            result = register(None, None, config, source_features=features[pair.j], target_features=features[pair.i])
+            source, target = features[pair.j], features[pair.i]
+            result = register(None, None, config, source_features=source, target_features=target)
             rotation_error, translation_error = transform_errors(result.transformation, pair.transformation)
+            source_indices, target_indices = correspondences(source.descriptors, target.descriptors, one_way)
             scene_outcomes.append(
                 PairOutcome(
                     scene, pair.i, pair.j,
-                    inlier_ratio(result.source_keypoints, result.target_keypoints, pair.transformation),
+                    inlier_ratio(source.keypoints[source_indices], target.keypoints[target_indices], pair.transformation),
                     threedmatch_rmse_squared(result.transformation, pair.transformation, pair.information),
                     rotation_error, translation_error,
                 )
@@ -152,7 +159,9 @@ def evaluate_3dmatch(
         "benchmark": benchmark,
         "keypoints": num_keypoints if num_keypoints is not None else "all",
         "descriptor": config.descriptor.name,
-        "FMR / IR": "IR = matches within 0.1 m under GT; FMR = pairs with IR > 0.05; all pairs",
+        "FMR / IR": "IR = fraction of one-way nearest-neighbour matches (source -> target, sampled keypoints, "
+        "no mutual filter) within 0.1 m under GT; FMR = pairs with IR > 0.05; all pairs",
+        "matching for registration": f"mutual filter {'on' if config.match.mutual else 'off'}",
         "RR": "e^T info e / info[0,0] <= 0.2^2 over non-consecutive pairs, mean of per-scene recall",
         "pairs per scene": max_pairs if max_pairs is not None else "all",
         "machine": _machine(),
@@ -257,8 +266,8 @@ def read_pair_list(path: str | Path) -> list[PairRow]:
 def evaluate_pairs(
     list_path: str | Path,
     config: RegistrationConfig,
-    max_rotation_deg: float = 15.0,
-    max_translation: float = 0.3,
+    max_rotation_deg: float = PAIR_MAX_ROTATION_DEG,
+    max_translation: float = PAIR_MAX_TRANSLATION,
     progress: bool = True,
 ) -> BenchmarkReport:
     """Register every listed pair; a pair succeeds when rotation error < ``max_rotation_deg`` and

@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
-from dbenet_core.geometry import estimate_normals, to_open3d
+from dbenet_core.geometry import estimate_normals, voxel_downsample
 
 Descriptor = Callable[[np.ndarray, RegistrationConfig], tuple[np.ndarray, np.ndarray]]
 
@@ -52,7 +52,7 @@ def fpfh_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.nd
 
     voxel = config.voxel_size
     options = config.descriptor
-    cloud = to_open3d(points).voxel_down_sample(voxel)
+    cloud = voxel_downsample(points, voxel)
     estimate_normals(cloud, options.fpfh_normal_radius_factor * voxel, options.fpfh_max_nn_normal)
     search = o3d.geometry.KDTreeSearchParamHybrid(
         radius=options.fpfh_feature_radius_factor * voxel, max_nn=options.fpfh_max_nn_feature

@@ -7,6 +7,7 @@ frame ``a`` (``p_a = R p_b + t``); distances are metres, angles degrees unless a
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -28,6 +29,20 @@ def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     points = np.asarray(points)
     moved = points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
     return moved.astype(points.dtype, copy=False)
+
+
+def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation (orthonormal, det +1) nearest a 3x3 ``matrix`` in the Frobenius norm (SVD projection)."""
+    left, _, right = np.linalg.svd(matrix)
+    return left @ np.diag([1.0, 1.0, np.linalg.det(left @ right)]) @ right
+
+
+def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``[4]`` (x, y, z, w; sign chosen so that w >= 0) of a 3x3 rotation matrix."""
+    quaternion = Rotation.from_matrix(rotation).as_quat()
+    if quaternion[3] < 0:
+        quaternion = -quaternion
+    return quaternion / np.linalg.norm(quaternion)
 
 
 def rotation_angle_deg(rotation: np.ndarray) -> float:
@@ -62,12 +77,12 @@ def crop_range(points: np.ndarray, min_range: float = 0.0, max_range: float = np
     return points[(distance >= min_range) & (distance <= max_range)]
 
 
-def random_subsample(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray:
-    """At most ``max_points`` points drawn without replacement with a seeded generator (order kept)."""
-    if len(points) <= max_points:
-        return points
-    keep = np.sort(np.random.default_rng(seed).choice(len(points), size=max_points, replace=False))
-    return points[keep]
+def random_sample_indices(num_points: int, max_count: int | None, seed: int = 0) -> np.ndarray:
+    """Sorted indices of at most ``max_count`` of ``num_points`` items, drawn without replacement
+    with a seeded generator; all indices when ``max_count`` is None or not below ``num_points``."""
+    if max_count is None or num_points <= max_count:
+        return np.arange(num_points)
+    return np.sort(np.random.default_rng(seed).choice(num_points, size=max_count, replace=False))
 
 
 def to_open3d(points: np.ndarray):
@@ -77,11 +92,12 @@ def to_open3d(points: np.ndarray):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
 
 
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Open3D voxel-grid subsampling: one point per occupied ``voxel_size`` (m) cell, the cell's centroid."""
+def voxel_downsample(points: np.ndarray, voxel_size: float):
+    """Open3D voxel-grid subsampling of ``[N, 3]`` points: an ``open3d.geometry.PointCloud`` with one
+    point per occupied ``voxel_size`` (m) cell, the cell's centroid."""
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    return np.asarray(to_open3d(points).voxel_down_sample(voxel_size).points, dtype=np.float32)
+    return to_open3d(points).voxel_down_sample(voxel_size)
 
 
 def estimate_normals(cloud, radius: float, max_nn: int) -> None:

@@ -12,7 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from dbenet_core.geometry import nearest_rotation
+
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".bin")
+ROTATION_TOLERANCE = 1e-2
 
 
 class PointCloudIOError(ValueError):
@@ -56,7 +59,10 @@ def write_points(path: str | Path, points: np.ndarray) -> Path:
 
 def read_transform(path: str | Path) -> np.ndarray:
     """Read a 4x4 rigid transform from a text file (``#`` comments allowed; 16 numbers or a 3x4
-    KITTI row) or from ``.npy``; returns float64 ``[4, 4]``."""
+    KITTI row) or from ``.npy``; returns float64 ``[4, 4]`` with the rotation block projected onto
+    the nearest rotation (files such as the 3DMatch demo's ``gt.npy`` are orthonormal only to about
+    1e-4, which alone reads as a 0.6 degree rotation error). A rotation block farther than
+    ``ROTATION_TOLERANCE`` from orthonormal, or a reflection, raises :class:`PointCloudIOError`."""
     path = Path(path)
     if not path.is_file():
         raise PointCloudIOError(f"{path}: no such file")
@@ -75,6 +81,14 @@ def read_transform(path: str | Path) -> np.ndarray:
     matrix = values.reshape(4, 4)
     if not np.all(np.isfinite(matrix)) or not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0]):
         raise PointCloudIOError(f"{path}: not a homogeneous transform (last row {matrix[3].tolist()})")
+    rotation = matrix[:3, :3]
+    deviation = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    if deviation > ROTATION_TOLERANCE or np.linalg.det(rotation) <= 0:
+        raise PointCloudIOError(
+            f"{path}: the 3x3 block is not a rotation (|R^T R - I| up to {deviation:.3g}, "
+            f"det {np.linalg.det(rotation):.3g}; allowed {ROTATION_TOLERANCE}, det > 0)"
+        )
+    matrix[:3, :3] = nearest_rotation(rotation)
     return matrix
 
 

@@ -7,14 +7,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dbenet_core.config import MatchConfig
-
-
-def sample_keypoints(num_points: int, num_keypoints: int | None, seed: int = 0) -> np.ndarray:
-    """Indices of at most ``num_keypoints`` of ``num_points`` keypoints, drawn without replacement
-    with a seeded generator and returned sorted; all indices when ``num_keypoints`` is None or larger."""
-    if num_keypoints is None or num_points <= num_keypoints:
-        return np.arange(num_points)
-    return np.sort(np.random.default_rng(seed).choice(num_points, size=num_keypoints, replace=False))
+from dbenet_core.geometry import random_sample_indices
 
 
 def nearest_neighbours(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
@@ -44,8 +37,8 @@ def correspondences(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sample keypoints on both sides (``config.num_keypoints``, seeded: a cloud gets the same sample
     whichever side it is on), then match; returns indices into the full source / target keypoint arrays."""
-    source_sample = sample_keypoints(len(source_descriptors), config.num_keypoints, config.seed)
-    target_sample = sample_keypoints(len(target_descriptors), config.num_keypoints, config.seed)
+    source_sample = random_sample_indices(len(source_descriptors), config.num_keypoints, config.seed)
+    target_sample = random_sample_indices(len(target_descriptors), config.num_keypoints, config.seed)
     source_matched, target_matched = match_features(
         source_descriptors[source_sample], target_descriptors[target_sample], config.mutual
     )

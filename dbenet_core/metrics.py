@@ -12,13 +12,13 @@ from dataclasses import dataclass
 from typing import Iterable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from dbenet_core.estimation import residuals
 from dbenet_core.geometry import (
     invert_transform,
     make_transform,
     rotation_angle_deg,
+    rotation_to_quaternion,
     transform_errors,
 )
 
@@ -27,6 +27,8 @@ FMR_INLIER_RATIO = 0.05
 RMSE_THRESHOLD = 0.2
 KITTI_MAX_RTE = 2.0
 KITTI_MAX_RRE_DEG = 5.0
+PAIR_MAX_ROTATION_DEG = 15.0
+PAIR_MAX_TRANSLATION = 0.3
 
 
 def inlier_ratio(
@@ -54,10 +56,7 @@ def threedmatch_rmse_squared(transform_estimate: np.ndarray, transform_truth: np
     rotation vector: as in the published evaluation code, the proxy therefore weighs rotation
     errors as half their angle (exact for translation errors)."""
     error = invert_transform(transform_truth) @ transform_estimate
-    quaternion = Rotation.from_matrix(error[:3, :3]).as_quat()
-    if quaternion[3] < 0:
-        quaternion = -quaternion
-    vector = np.concatenate([error[:3, 3], quaternion[:3]])
+    vector = np.concatenate([error[:3, 3], rotation_to_quaternion(error[:3, :3])[:3]])
     return float(vector @ information @ vector / information[0, 0])
 
 

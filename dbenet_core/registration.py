@@ -35,7 +35,7 @@ from dbenet_core.estimation import (
     root_mean_square,
 )
 from dbenet_core.features import describe
-from dbenet_core.geometry import crop_range, random_subsample
+from dbenet_core.geometry import crop_range, random_sample_indices
 from dbenet_core.matching import correspondences
 
 
@@ -112,7 +112,7 @@ def compute_features(points: np.ndarray, config: RegistrationConfig, role: str =
     voxel = config.voxel
     kept = crop_range(points, voxel.min_range, voxel.max_range)
     if voxel.max_points is not None:
-        kept = random_subsample(kept, voxel.max_points, config.match.seed)
+        kept = kept[random_sample_indices(len(kept), voxel.max_points, config.match.seed)]
     if len(kept) == 0:
         raise RegistrationError(f"{role}: no points within range [{voxel.min_range}, {voxel.max_range}] m of the sensor")
     preprocessed = time.perf_counter()

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from dbenet_core.geometry import rotation_to_quaternion
 from msg_tools.messages import (
     Flavour,
     MessageError,
@@ -62,10 +63,7 @@ def matrix_to_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rotation.T @ rotation, np.eye(3), atol=RIGIDITY_TOLERANCE
     ) or np.linalg.det(rotation) < 0:
         raise MessageError("transform is not rigid (rotation must be orthonormal with det +1, last row 0 0 0 1)")
-    quaternion = Rotation.from_matrix(rotation).as_quat()
-    if quaternion[3] < 0:
-        quaternion = -quaternion
-    return T[:3, 3].copy(), quaternion / np.linalg.norm(quaternion)
+    return T[:3, 3].copy(), rotation_to_quaternion(rotation)
 
 
 def pose_to_matrix(position: Sequence[float], quaternion_xyzw: Sequence[float]) -> np.ndarray:

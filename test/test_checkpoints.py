@@ -155,6 +155,16 @@ def test_broken_checkpoints_are_refused(tmp_path):
         load_model(weights)
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal of CUDA where CUDA is unavailable")
+def test_unavailable_or_unknown_devices_are_refused(tmp_path):
+    weights, _ = save_checkpoint(build_model(config("fcgf")), tmp_path / "net")
+    with pytest.raises(CheckpointError, match="CUDA"):
+        load_model(weights, device="cuda")
+    with pytest.raises(CheckpointError, match="not a torch device"):
+        load_model(weights, device="gpu0")
+    assert next(load_model(weights, device=torch.device("cpu")).parameters()).device.type == "cpu"
+
+
 @pytest.mark.parametrize("me_version", ["0.4", "0.5"])
 def test_fcgf_layout_lands_in_place(tmp_path, cloud, me_version):
     layout = me_resunetbn2c_layout(conv1_kernel_size=7, me_version=me_version)

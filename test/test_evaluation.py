@@ -10,13 +10,16 @@ import pytest
 from scipy.spatial import cKDTree
 
 from dbenet_core.cli import main
-from dbenet_core.config import outdoor
+from dbenet_core.config import indoor, outdoor
 from dbenet_core.datasets.kitti import write_sequence
 from dbenet_core.datasets.threedmatch import GroundTruthPair, ThreeDMatchTest, write_ground_truth
 from dbenet_core.estimation import point_to_point_information
-from dbenet_core.evaluation import evaluate_kitti, kitti_pairs
+from dbenet_core.evaluation import evaluate_3dmatch, evaluate_kitti, kitti_pairs
 from dbenet_core.geometry import transform_points
-from dbenet_core.io import read_transform, write_points
+from dbenet_core.io import read_points, read_transform, write_points
+from dbenet_core.matching import correspondences
+from dbenet_core.metrics import inlier_ratio
+from dbenet_core.registration import compute_features
 
 
 @pytest.fixture
@@ -57,6 +60,25 @@ def test_eval_3dmatch_end_to_end(threedmatch_root, tmp_path, capsys):
     assert all(0.05 < row["IR"] <= 1.0 for row in report["rows"])
     assert report["protocol"]["keypoints"] == 5000 and report["config"]["match"]["num_keypoints"] == 5000
     assert "| scene | pairs | FMR | IR | RR |" in markdown and markdown == (out / "3dmatch_evaluation.md").read_text() + "\n"
+
+
+def test_inlier_ratio_uses_one_way_matches_whatever_the_registration_matching(threedmatch_root):
+    config = indoor()
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"),
+                            match=dataclasses.replace(config.match, mutual=True))
+    report = evaluate_3dmatch(threedmatch_root, config, num_keypoints=2000, scenes=["7-scenes-redkitchen"], progress=False)
+    kitchen = threedmatch_root / "fragments" / "7-scenes-redkitchen"
+    target = compute_features(read_points(kitchen / "cloud_bin_0.ply"), config)
+    source = compute_features(read_points(kitchen / "cloud_bin_5.npy"), config)
+    truth = ThreeDMatchTest(threedmatch_root, "3DMatch").pairs("7-scenes-redkitchen")[0].transformation
+    ratios = {}
+    for mutual in (False, True):
+        match = dataclasses.replace(config.match, num_keypoints=2000, mutual=mutual)
+        source_indices, target_indices = correspondences(source.descriptors, target.descriptors, match)
+        ratios[mutual] = inlier_ratio(source.keypoints[source_indices], target.keypoints[target_indices], truth)
+    assert len(source_indices) < min(2000, len(source.keypoints))
+    assert report.rows[0]["IR"] == pytest.approx(ratios[False]) and ratios[False] != pytest.approx(ratios[True])
+    assert "one-way" in report.protocol["FMR / IR"] and report.protocol["matching for registration"] == "mutual filter on"
 
 
 def test_kitti_pairs_are_at_least_the_distance_apart():

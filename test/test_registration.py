@@ -7,9 +7,10 @@ import dataclasses
 
 import numpy as np
 import pytest
-
+import torch
 from scipy.spatial.transform import Rotation
 
+from dbenet_core.checkpoints import save_checkpoint
 from dbenet_core.config import GateConfig, MatchConfig, RefineConfig, RegistrationConfig, indoor, with_voxel_size
 from dbenet_core.estimation import (
     check_gates,
@@ -22,12 +23,15 @@ from dbenet_core.geometry import (
     crop_range,
     invert_transform,
     make_transform,
+    random_sample_indices,
+    rotation_to_quaternion,
     transform_errors,
     transform_points,
     voxel_downsample,
 )
 from dbenet_core.io import PointCloudIOError, read_points, read_transform, write_points
-from dbenet_core.matching import correspondences, match_features, sample_keypoints
+from dbenet_core.matching import correspondences, match_features
+from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.registration import Odometry, RegistrationError, compute_features, register
 
 VOXEL = 0.08
@@ -118,6 +122,29 @@ def test_read_transform_accepts_4x4_and_kitti_rows_and_rejects_others(tmp_path):
         read_transform(tmp_path / "bad.txt")
 
 
+def test_read_transform_projects_nearly_orthonormal_rotations_and_rejects_others(tmp_path):
+    rounded = KNOWN_MOTION.copy()
+    rounded[:3, :3] += np.random.default_rng(0).normal(scale=1e-4, size=(3, 3))
+    np.save(tmp_path / "rounded.npy", rounded)
+    projected = read_transform(tmp_path / "rounded.npy")
+    np.testing.assert_allclose(projected[:3, :3].T @ projected[:3, :3], np.eye(3), atol=1e-12)
+    assert np.linalg.det(projected[:3, :3]) == pytest.approx(1.0)
+    assert transform_errors(projected, KNOWN_MOTION)[0] < 0.05
+    np.testing.assert_array_equal(projected[:3, 3], KNOWN_MOTION[:3, 3])
+    for name, block in (("scaled", 2.0 * np.eye(3)), ("mirrored", np.diag([1.0, 1.0, -1.0]))):
+        np.save(tmp_path / f"{name}.npy", make_transform(block, np.zeros(3)))
+        with pytest.raises(PointCloudIOError, match="not a rotation"):
+            read_transform(tmp_path / f"{name}.npy")
+
+
+def test_rotation_to_quaternion_has_non_negative_w_and_round_trips():
+    for rotvec in ([0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [0.0, 0.0, np.pi - 1e-3], [2.0, 1.0, -1.5]):
+        rotation = Rotation.from_rotvec(rotvec).as_matrix()
+        quaternion = rotation_to_quaternion(rotation)
+        assert quaternion[3] >= 0.0 and np.linalg.norm(quaternion) == pytest.approx(1.0)
+        np.testing.assert_allclose(Rotation.from_quat(quaternion).as_matrix(), rotation, atol=1e-12)
+
+
 def test_geometry_helpers():
     points = np.array([[1.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, 0.0, 50.0]])
     moved = transform_points(points, KNOWN_MOTION)
@@ -125,7 +152,7 @@ def test_geometry_helpers():
     np.testing.assert_allclose(invert_transform(KNOWN_MOTION) @ KNOWN_MOTION, np.eye(4), atol=1e-12)
     assert crop_range(points, 2.0, 10.0).tolist() == [[0.0, 5.0, 0.0]]
     grid = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.31, 0.0, 0.0]])
-    assert len(voxel_downsample(grid, 0.1)) == 2
+    assert len(voxel_downsample(grid, 0.1).points) == 2
     rotation_error, translation_error = transform_errors(KNOWN_MOTION, np.eye(4))
     assert rotation_error == pytest.approx(np.degrees(Rotation.from_matrix(KNOWN_MOTION[:3, :3]).magnitude()))
     assert translation_error == pytest.approx(np.linalg.norm([0.4, -0.2, 0.1]))
@@ -143,11 +170,11 @@ def test_mutual_matching_keeps_only_mutual_nearest_neighbours():
 
 
 def test_keypoint_sampling_is_seeded_and_bounded():
-    first = sample_keypoints(1000, 100, seed=4)
+    first = random_sample_indices(1000, 100, seed=4)
     assert len(first) == 100 and len(set(first)) == 100 and np.all(np.diff(first) > 0)
-    assert np.array_equal(first, sample_keypoints(1000, 100, seed=4))
-    assert not np.array_equal(first, sample_keypoints(1000, 100, seed=5))
-    assert np.array_equal(sample_keypoints(50, 100), np.arange(50))
+    assert np.array_equal(first, random_sample_indices(1000, 100, seed=4))
+    assert not np.array_equal(first, random_sample_indices(1000, 100, seed=5))
+    assert np.array_equal(random_sample_indices(50, 100), np.arange(50))
     descriptors = np.random.default_rng(0).random((1000, 8)).astype(np.float32)
     source_indices, target_indices = correspondences(descriptors, descriptors, MatchConfig(num_keypoints=100, seed=4))
     assert np.array_equal(source_indices, first) and np.array_equal(target_indices, first)
@@ -290,12 +317,6 @@ def test_odometry_reinitialises_after_consecutive_rejections():
 # ---- the DBENet descriptor -------------------------------------------------------------------
 
 def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
-    try:
-        import torch
-        from dbenet_core.checkpoints import save_checkpoint
-        from dbenet_core.model import ModelConfig, build_model
-    except Exception as error:  # the network package is written in parallel; skip until it imports
-        pytest.skip(f"dbenet_core.model / dbenet_core.checkpoints not importable yet: {type(error).__name__}: {error}")
     torch.manual_seed(0)
     model = build_model(ModelConfig.indoor())
     weights_path, _ = save_checkpoint(model, tmp_path / "random_indoor")
@@ -305,6 +326,16 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
     features = compute_features(small, config)
     assert features.descriptors.shape == (len(features.keypoints), 32)
     np.testing.assert_allclose(np.linalg.norm(features.descriptors, axis=1), 1.0, atol=1e-4)
-    result = register(transform_points(small, invert_transform(KNOWN_MOTION)), None, config, target_features=features)
-    assert result.transformation.shape == (4, 4) and result.num_correspondences > 0
-    assert result.accepted or result.reason
+    moved = compute_features(transform_points(small, invert_transform(KNOWN_MOTION)), config)
+    result = register(None, None, config, source_features=moved, target_features=features)
+    assert result.num_correspondences > 0
+    assert _rows_within(result.source_keypoints, moved.keypoints) and _rows_within(result.target_keypoints, features.keypoints)
+    rotation = result.transformation[:3, :3]
+    np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-6)
+    assert np.linalg.det(rotation) == pytest.approx(1.0) and np.array_equal(result.transformation[3], [0, 0, 0, 1])
+    assert {"features_source", "features_target", "matching", "total"} <= set(result.timings)
+
+
+def _rows_within(rows: np.ndarray, array: np.ndarray) -> bool:
+    """Whether every row of ``rows`` is a row of ``array``."""
+    return set(map(tuple, rows.tolist())) <= set(map(tuple, array.tolist()))

@@ -66,11 +66,13 @@ def test_loss_ignores_false_negatives_within_the_radius():
 
 def test_loss_uses_the_configured_sample_counts_and_margins():
     features, points, pairs = _one_hot_sample()
-    relaxed = ContrastiveLossConfig(num_positives=4, num_negative_candidates=8, negative_margin=1.0)
     swapped = features.roll(1, dims=0)
-    positive, negative = hardest_contrastive_loss(features, swapped, points, points.clone(), pairs, RADIUS, relaxed)
-    assert float(positive) == pytest.approx((2 ** 0.5 - 0.1) ** 2, rel=1e-5)
-    assert float(negative) >= 0.0
+    for margin in (1.0, 2.0):
+        # every anchor's descriptor reappears at a point 0.1 m away (outside RADIUS): hardest negative distance 0
+        relaxed = ContrastiveLossConfig(num_positives=4, num_negative_candidates=len(points), negative_margin=margin)
+        positive, negative = hardest_contrastive_loss(features, swapped, points, points.clone(), pairs, RADIUS, relaxed)
+        assert float(positive) == pytest.approx((2 ** 0.5 - 0.1) ** 2, rel=1e-5)
+        assert float(negative) == pytest.approx(margin ** 2, rel=1e-6)
 
 
 def test_loss_rejects_inconsistent_inputs():

@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from dbenet_core.datasets import kitti
 from dbenet_core.datasets.threedmatch import GroundTruthPair, write_ground_truth
+from dbenet_core.estimation import point_to_point_information
 from dbenet_core.geometry import invert_transform, transform_points
 from dbenet_core.io import write_points
 from dbenet_core.synthetic.drive import Drive
@@ -120,20 +121,14 @@ def fragment_pairs(fragments: Sequence[Fragment], radius: float = OVERLAP_RADIUS
 def information_matrix(points_i: np.ndarray, points_j: np.ndarray, T_i_j: np.ndarray, radius: float) -> np.ndarray:
     """6 x 6 information matrix of a pair, built like 3DMatch's gt.info.
 
-    Sums A^T A over the points p of fragment i (its frame, metres) that have a point of j (mapped by
-    ``T_i_j``) within ``radius``, with A = [I | -[p]_x]; info[0, 0] is the number of these points.
-    For an error vector e = (t, w), e^T info e / info[0, 0] is the mean of |t + w x p|^2.
+    :func:`dbenet_core.estimation.point_to_point_information` of the points p of fragment i (its
+    frame, metres) that have a point of j (mapped by ``T_i_j``) within ``radius``: sum of A^T A with
+    A = [I | -[p]_x]; info[0, 0] is the number of these points. For an error vector e = (t, w),
+    e^T info e / info[0, 0] is the mean of |t + w x p|^2.
     """
     moved = transform_points(np.asarray(points_j, dtype=np.float64), T_i_j)
     distances, _ = cKDTree(moved).query(points_i, distance_upper_bound=radius)
-    x, y, z = np.asarray(points_i, dtype=np.float64)[np.isfinite(distances)].T
-    zero, one = np.zeros_like(x), np.ones_like(x)
-    A = np.stack([
-        np.stack([one, zero, zero, zero, z, -y], axis=-1),
-        np.stack([zero, one, zero, -z, zero, x], axis=-1),
-        np.stack([zero, zero, one, y, -x, zero], axis=-1),
-    ], axis=1)
-    return np.einsum("nki,nkj->ij", A, A)
+    return point_to_point_information(np.asarray(points_i, dtype=np.float64)[np.isfinite(distances)])
 
 
 def write_threedmatch_train(fragments: Sequence[Fragment], root: Path | str, thresholds: Sequence[float] = (0.30, 0.10),

@@ -1,7 +1,7 @@
 """The messages dbenet_register outputs, built once for the live node (rclpy) and the replay (rosbags).
 
 :class:`OutputBuilder` turns a registration result or an odometry step into a dict
-``{topic: message}`` (topics relative to the node's namespace, as in :data:`TOPICS`) in the
+``{topic: message}`` (topics relative to the node's namespace except /diagnostics and /tf) in the
 requested flavour, and keeps the odometry state the messages need: the accumulated pose
 covariance and the previous stamp (for the twist). Every stamp is an input header stamp (ns).
 """
@@ -24,7 +24,6 @@ from msg_tools.poses import odometry, pose_with_covariance_stamped, tf_message, 
 
 ODOMETRY, POSE, CORRESPONDENCES, ALIGNED_POINTS = "odometry", "pose", "correspondences", "aligned_points"
 DIAGNOSTICS, TF = "/diagnostics", "/tf"
-TOPICS = (ODOMETRY, POSE, CORRESPONDENCES, ALIGNED_POINTS, DIAGNOSTICS, TF)
 DIAGNOSTIC_NAME = "dbenet_register: registration"
 ORIGIN_VARIANCE = 1e-9
 
@@ -58,9 +57,16 @@ def compose_pose_covariance(pose_covariance: np.ndarray, T_odom_target: np.ndarr
 
 
 def twist_of(T_previous_current: np.ndarray, covariance: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mean twist (vx, vy, vz, wx, wy, wz; m/s, rad/s) over ``dt_s`` seconds of a relative motion, and its covariance."""
-    rates = np.concatenate([T_previous_current[:3, 3], Rotation.from_matrix(T_previous_current[:3, :3]).as_rotvec()])
-    return rates / dt_s, covariance / dt_s**2
+    """Mean twist (vx, vy, vz, wx, wy, wz; m/s, rad/s) over ``dt_s`` seconds of the relative motion
+    ``T_previous_current``, expressed in the current frame (the odometry's child_frame_id, as ROS
+    wants), and its covariance.
+
+    The motion and its ``covariance`` are in the previous frame; both are rotated by R^T (the
+    rotation vector is its own image under R, so only the translation changes)."""
+    rotation, translation = T_previous_current[:3, :3], T_previous_current[:3, 3]
+    rates = np.concatenate([rotation.T @ translation, rotation.T @ Rotation.from_matrix(rotation).as_rotvec()])
+    to_current = np.kron(np.eye(2), rotation.T)
+    return rates / dt_s, to_current @ covariance @ to_current.T / dt_s**2
 
 
 def step_status(step: OdometryStep, max_consecutive_rejections: int) -> tuple[str, str]:

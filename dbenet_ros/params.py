@@ -128,7 +128,8 @@ NODE_PARAMETERS: tuple[NodeParameter, ...] = (
     NodeParameter("max_input_points", "Messages with more points than this are refused (guards memory and latency)",
                   (1, 100_000_000), default=1_000_000),
     NodeParameter("odom_frame", "Frame of the odometry", default="odom"),
-    NodeParameter("base_frame", "Child frame of the odometry; empty: the input cloud's frame", default=""),
+    NodeParameter("base_frame", "Child frame of the odometry: the frame of the input clouds (sensor frame); "
+                  "empty: the cloud's frame_id. No base->sensor extrinsic is applied", default=""),
     NodeParameter("publish_tf", "Publish odom_frame -> base_frame on /tf (needs tf2_msgs)", default=True),
     NodeParameter("publish_markers", "Publish the correspondences as a MarkerArray", default=True),
     NodeParameter("publish_aligned", "Publish the source cloud transformed into the target frame", default=False),
@@ -180,8 +181,33 @@ def preset_parameter_values(preset: str, voxel_size: float | None = None) -> dic
     return config_parameter_values(config)
 
 
-def check_value(spec: ParameterSpec, value: Any) -> Any:
-    """``value`` when it is within ``spec``'s range / choices, else :class:`ParameterError`."""
+def _type_name(value: Any) -> str:
+    """"boolean", "integer", "number" or "string": the kind of parameter value ``value`` is."""
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int):
+        return "integer"
+    return "number" if isinstance(value, float) else "string"
+
+
+def _accepts(expected: str, value: Any) -> bool:
+    if expected == "number":
+        return _type_name(value) in ("integer", "number")
+    return _type_name(value) == expected and (expected != "string" or isinstance(value, str))
+
+
+def check_value(spec: ParameterSpec, value: Any, default: Any = None) -> Any:
+    """``value`` when it has the parameter's type and is within ``spec``'s range / choices, else
+    :class:`ParameterError`.
+
+    The type is the type of ``default`` when given (an integer default takes integers only, a
+    number default integers or floats); choices take strings and ranges numbers in any case.
+    """
+    expected = _type_name(default) if default is not None else "string" if spec.choices else None
+    if spec.range is not None and expected in (None, "string"):
+        expected = "number"
+    if expected is not None and not _accepts(expected, value):
+        raise ParameterError(f"parameter {spec.name!r} is {value!r} ({type(value).__name__}); expected type {expected}")
     if spec.choices:
         choice = _device_choice(value) if spec.name == "device" else value
         if choice not in spec.choices:
@@ -207,14 +233,24 @@ def registration_config(preset: str, values: Mapping[str, Any]) -> RegistrationC
     config = core_config.preset(preset)
     if "voxel_size" in values:
         config = core_config.with_voxel_size(config, check_value(specs["voxel_size"], values["voxel_size"]))
+    defaults = config_parameter_values(config)
     sections = {name: getattr(config, name) for name in {spec.section for spec in CONFIG_PARAMETERS}}
     for name, value in values.items():
         spec = specs[name]
         if name == "voxel_size":
             continue
-        field = spec.to_field(check_value(spec, value), config.voxel_size)
+        field = spec.to_field(check_value(spec, value, defaults[name]), config.voxel_size)
         sections[spec.section] = dataclasses.replace(sections[spec.section], **{spec.key: field})
     return config.replace(**sections)
+
+
+def check_node_values(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` (names of :data:`NODE_PARAMETERS` -> values) after :func:`check_value` against each
+    parameter's type and range; unknown names raise ParameterError."""
+    specs = {spec.name: spec for spec in NODE_PARAMETERS}
+    if unknown := set(values) - set(specs):
+        raise ParameterError(f"unknown node parameter(s) {sorted(unknown)}; expected some of {sorted(specs)}")
+    return {name: check_value(specs[name], value, specs[name].default) for name, value in values.items()}
 
 
 def declare_parameters(node: Any) -> tuple[NodeSettings, RegistrationConfig]:
@@ -227,9 +263,10 @@ def declare_parameters(node: Any) -> tuple[NodeSettings, RegistrationConfig]:
     voxel_spec = CONFIG_PARAMETERS[0]
     voxel_size = check_value(voxel_spec, _declare(node, voxel_spec, preset_parameter_values(preset)["voxel_size"]))
     defaults = preset_parameter_values(preset, voxel_size)
-    values = {spec.name: check_value(spec, _declare(node, spec, defaults[spec.name])) for spec in CONFIG_PARAMETERS[1:]}
+    values = {spec.name: check_value(spec, _declare(node, spec, defaults[spec.name]), defaults[spec.name])
+              for spec in CONFIG_PARAMETERS[1:]}
     values["voxel_size"] = voxel_size
-    settings = {spec.name: check_value(spec, _declare(node, spec, spec.default)) for spec in NODE_PARAMETERS}
+    settings = check_node_values({spec.name: _declare(node, spec, spec.default) for spec in NODE_PARAMETERS})
     return NodeSettings(preset=preset, **settings), registration_config(preset, values)
 
 

@@ -3,7 +3,8 @@
 Modes (parameter ``mode``):
 
 - ``sequential``: subscribes ``points``; registers each scan to the previous accepted scan through
-  :class:`dbenet_core.registration.Odometry` and publishes ``odometry`` (T_odom_base),
+  :class:`dbenet_core.registration.Odometry` and publishes ``odometry`` (T_odom_sensor, the pose
+  of the clouds' frame; see ``base_frame``),
   ``pose`` (T_target_source of the last registration, in the previous scan's frame),
   ``correspondences``, optional ``aligned_points``, ``/diagnostics`` and ``/tf``.
 - ``pair``: subscribes ``source_points`` and ``target_points``, pairs them by header stamp within
@@ -31,6 +32,7 @@ from typing import Any, Generic, TypeVar
 
 import numpy as np
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -107,12 +109,10 @@ class LatestSlot(Generic[T]):
         self._condition = threading.Condition()
         self._item: T | None = None
         self._closed = False
-        self.received = 0
         self.dropped = 0
 
     def put(self, item: T) -> None:
         with self._condition:
-            self.received += 1
             if self._item is not None:
                 self.dropped += 1
             self._item = item
@@ -164,8 +164,9 @@ def reliability_of_publishers(node: Node, topic: str) -> ReliabilityPolicy | Non
 class InputSubscription:
     """A PointCloud2 subscription with keep-last ``depth`` and the configured reliability.
 
-    With ``auto`` it starts reliable and, every second, re-subscribes when the publishers' QoS
-    calls for another reliability (a reliable reader never matches a best-effort writer).
+    With ``auto`` it starts reliable and, every second of steady (wall) time, re-subscribes when the
+    publishers' QoS calls for another reliability (a reliable reader never matches a best-effort
+    writer). The timer is on a steady clock so that it also runs with ``use_sim_time`` before any /clock.
     """
 
     def __init__(self, node: Node, topic: str, callback: Callable[[Any], None], reliability: str, depth: int) -> None:
@@ -175,7 +176,7 @@ class InputSubscription:
         self.reliability = initial
         self._subscription = self._subscribe(initial)
         if self._auto:
-            node.create_timer(QOS_CHECK_PERIOD_S, self.follow_publishers)
+            node.create_timer(QOS_CHECK_PERIOD_S, self.follow_publishers, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _subscribe(self, reliability: ReliabilityPolicy) -> Any:
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth, reliability=reliability)
@@ -204,6 +205,8 @@ class RegisterNode(Node):
             cached_model(self.config.descriptor.model, self.config.descriptor.device)
         self._slot: LatestSlot[tuple[Scan, Scan | None]] = LatestSlot()
         self._processed = 0
+        self._messages_received = 0
+        self._frame_warning_given = False
         self._create_publishers()
         self._inputs = self._create_inputs()
         self._worker = threading.Thread(target=self._run, name="dbenet_register_worker", daemon=True)
@@ -212,6 +215,11 @@ class RegisterNode(Node):
             f"mode {self.settings.mode}, preset {self.settings.preset}, descriptor {self.config.descriptor.name}, "
             f"voxel {self.config.voxel_size} m, input QoS {self.settings.qos_reliability} depth {self.settings.qos_depth}"
         )
+
+    @property
+    def frames_received(self) -> int:
+        """Input messages received (in pair mode both topics together, as ``frames_dropped``)."""
+        return self._messages_received
 
     @property
     def frames_dropped(self) -> int:
@@ -258,14 +266,19 @@ class RegisterNode(Node):
 
         if settings.mode == "sequential":
             self._odometry = Odometry(self.config, settings.max_consecutive_rejections)
-            return [subscribe("points", lambda msg: self._slot.put((Scan(msg, time.monotonic()), None)))]
+            return [subscribe("points", self._offer_scan)]
         self._pairer = ApproxTimePairer(settings.pair_slop)
         return [
             subscribe("source_points", lambda msg: self._offer_pair(self._pairer.push_source, msg)),
             subscribe("target_points", lambda msg: self._offer_pair(self._pairer.push_target, msg)),
         ]
 
+    def _offer_scan(self, msg: Any) -> None:
+        self._messages_received += 1
+        self._slot.put((Scan(msg, time.monotonic()), None))
+
     def _offer_pair(self, push: Callable[[int, Scan], tuple[Scan, Scan] | None], msg: Any) -> None:
+        self._messages_received += 1
         scan = Scan(msg, time.monotonic())
         pair = push(scan.stamp_ns, scan)
         if pair is not None:
@@ -286,11 +299,17 @@ class RegisterNode(Node):
                     self._process_scan(scan)
                 else:
                     self._process_pair(scan, target)
+                continue
             except (InputRejected, PointCloud2Error, RegistrationError) as err:
-                self._report(scan, "ERROR", f"input refused: {err}", {})
+                text = f"input refused: {err}"
             except Exception as err:  # noqa: BLE001 - one frame's failure must not stop the node
                 self.get_logger().error(f"registration failed: {err}\n{traceback.format_exc()}")
-                self._report(scan, "ERROR", f"registration failed: {type(err).__name__}: {err}", {})
+                text = f"registration failed: {type(err).__name__}: {err}"
+            try:
+                self._report(scan, "ERROR", text, {})
+            except Exception as err:  # noqa: BLE001 - the worker must survive a failing publisher too
+                self.get_logger().error(f"stamp {scan.stamp_ns}: {text}; its diagnostic was not published: "
+                                        f"{type(err).__name__}: {err}")
 
     def _points_of(self, scan: Scan) -> np.ndarray:
         """Decoded points of ``scan``; messages over ``max_input_points`` are refused before decoding."""
@@ -303,7 +322,17 @@ class RegisterNode(Node):
         scan.points = decode_pointcloud2(msg).xyz
         return scan.points
 
+    def _warn_on_frame_mismatch(self, frame_id: str) -> None:
+        """Warn once when ``base_frame`` names another frame than the clouds' (no extrinsic is applied)."""
+        base_frame = self.settings.base_frame
+        if base_frame and base_frame != frame_id and not self._frame_warning_given:
+            self._frame_warning_given = True
+            self.get_logger().warning(
+                f"base_frame {base_frame!r} differs from the clouds' frame_id {frame_id!r}: the odometry is the "
+                f"pose of {frame_id!r} (no base->sensor extrinsic is applied), published as {base_frame!r}")
+
     def _process_scan(self, scan: Scan) -> None:
+        self._warn_on_frame_mismatch(scan.frame_id)
         points = self._points_of(scan)
         step = self._odometry.register_frame(points)
         self._publish(self._outputs.odometry_step(step, points, scan.stamp_ns, scan.frame_id))
@@ -322,7 +351,7 @@ class RegisterNode(Node):
 
     def _report(self, scan: Scan, level: str, text: str, values: dict[str, object]) -> None:
         counters = {
-            "frames_received": self._slot.received,
+            "frames_received": self.frames_received,
             "frames_processed": self._processed,
             "frames_dropped": self.frames_dropped,
             "latency_ms": 1000.0 * (time.monotonic() - scan.received_at),
@@ -342,7 +371,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         node = RegisterNode()
     except (ParameterError, ParameterException, CheckpointError, DescriptorError) as err:
-        logger.fatal(f"{err} (see docs/ROS.md; descriptor:=fpfh needs no weights)")
+        logger.fatal(f"cannot start: {err} (see docs/ROS.md; descriptor:=fpfh needs no weights)")
         rclpy.try_shutdown()
         return 2
     if profile is not None:

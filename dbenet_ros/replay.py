@@ -12,7 +12,7 @@ of the topic (auto-selected when the bag has one) with :class:`dbenet_core.regis
 into DIR:
 
 - ``bag/``: rosbag2 (mcap) with /odometry, /pose, /correspondences, /diagnostics, /tf;
-- ``trajectory_tum.txt`` and ``trajectory_kitti.txt`` (T_odom_base of every published odometry);
+- ``trajectory_tum.txt`` and ``trajectory_kitti.txt`` (T_odom_sensor of every published odometry);
 - ``trajectory.png`` (x-y path, with ground truth when known);
 - ``metrics.json``: frame counts, per-frame latency p50 / p95 / max, and with ground truth ATE / RPE.
 
@@ -44,7 +44,7 @@ from dbenet_core.datasets.kitti import KittiError, read_calib, read_poses, velo_
 from dbenet_core.features import DescriptorError
 from dbenet_core.registration import Odometry, RegistrationError
 from dbenet_ros.outputs import DIAGNOSTICS, OutputBuilder, OutputOptions, result_values, step_status
-from dbenet_ros.params import DEFAULT_PRESET, NODE_PARAMETERS, ParameterError, registration_config
+from dbenet_ros.params import DEFAULT_PRESET, NODE_PARAMETERS, ParameterError, check_node_values, registration_config
 from dbenet_ros.trajectory import (
     Trajectory,
     ground_truth_at,
@@ -54,7 +54,7 @@ from dbenet_ros.trajectory import (
     write_kitti,
     write_tum,
 )
-from msg_tools.bags import BagError, BagWriter, count_messages, iter_messages, iter_pointclouds
+from msg_tools.bags import BagError, BagWriter, MalformedCloud, count_messages, iter_messages, iter_pointclouds
 from msg_tools.messages import MessageError, stamp_ns_of
 from msg_tools.poses import pose_msg_to_matrix
 
@@ -69,7 +69,8 @@ class ReplayError(ValueError):
 
 @dataclass
 class ReplayCounts:
-    """What happened to the clouds: accepted registrations, rejections, re-initialisations, refused clouds."""
+    """What happened to the clouds: accepted registrations, rejections (a registration that failed a
+    gate), re-initialisations, refused clouds (malformed or unusable, with the reasons)."""
 
     frames: int = 0
     accepted: int = 0
@@ -142,7 +143,7 @@ def replay(
     *,
     topic: str | None = None,
     max_consecutive_rejections: int = DEFAULT_MAX_REJECTIONS,
-    odom_frame: str = "odom",
+    output_options: OutputOptions = OutputOptions(),
     ground_truth_poses: np.ndarray | None = None,
     ground_truth_topic: str = GROUND_TRUTH_TOPIC,
     start: int | None = None,
@@ -152,11 +153,13 @@ def replay(
     """Register every selected cloud of ``bag`` sequentially and write the outputs into ``out_dir``.
 
     ``ground_truth_poses`` ([T, 4, 4], one per cloud of the topic in bag order, before selection)
-    take precedence over the bag's ``ground_truth_topic``. Raises BagError / ReplayError on bad input.
+    take precedence over the bag's ``ground_truth_topic``. A malformed or unusable cloud is refused
+    (an ERROR diagnostic, counted in ``refused``) and the replay goes on, as in the live node.
+    Raises BagError / ReplayError on bad input.
     """
     bag, out_dir = Path(bag), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    clouds = iter_pointclouds(bag, topic, start, end, every)
+    clouds = iter_pointclouds(bag, topic, start, end, every, on_error="report")
     first = next(clouds, None)
     if first is None:
         raise ReplayError(f"{bag}: no cloud selected (start={start}, end={end}, every={every})")
@@ -164,24 +167,27 @@ def replay(
     odometry = Odometry(config, max_consecutive_rejections)
     counts, latencies, stamps, poses, indices = ReplayCounts(), [], [], [], []
     with BagWriter(out_dir / "bag") as writer:
-        outputs = OutputBuilder(OutputOptions(odom_frame=odom_frame, markers=True, aligned=False, tf=True),
-                                flavour=writer.typestore)
+        outputs = OutputBuilder(output_options, flavour=writer.typestore)
         selected_indices = range(*slice(start, end, every).indices(10**12))
         progress = tqdm(zip(selected_indices, chain([first], clouds)), total=total, desc="replay", unit="scan")
         for index, cloud in progress:
             counts.frames += 1
             started = time.perf_counter()
-            try:
-                step = odometry.register_frame(cloud.cloud.xyz)
-            except RegistrationError as err:
+            refusal = cloud.error if isinstance(cloud, MalformedCloud) else None
+            if refusal is None:
+                try:
+                    step = odometry.register_frame(cloud.cloud.xyz)
+                except RegistrationError as err:
+                    refusal = str(err)
+            if refusal is not None:
                 counts.refused += 1
-                counts.refused_reasons.append(f"cloud {index}: {err}")
-                writer.write(DIAGNOSTICS, outputs.diagnostics("ERROR", f"input refused: {err}", {}, cloud.stamp_ns),
+                counts.refused_reasons.append(f"cloud {index}: {refusal}")
+                writer.write(DIAGNOSTICS, outputs.diagnostics("ERROR", f"input refused: {refusal}", {}, cloud.stamp_ns),
                              cloud.stamp_ns)
                 continue
             latencies.append(time.perf_counter() - started)
             counts.accepted += int(step.accepted and step.result is not None)
-            counts.rejected += int(not step.accepted)
+            counts.rejected += int(step.result is not None and not step.accepted)
             counts.reinitialisations += int(step.reinitialized)
             messages = outputs.odometry_step(step, cloud.cloud.xyz, cloud.stamp_ns, cloud.frame_id)
             level, text = step_status(step, max_consecutive_rejections)
@@ -263,11 +269,23 @@ def config_from_options(options: argparse.Namespace) -> tuple[RegistrationConfig
     values.pop("preset", None)
     node_names = {spec.name for spec in NODE_PARAMETERS} | {"use_sim_time"}
     node_values = {name: values.pop(name) for name in list(values) if name in node_names}
-    return registration_config(preset, values), node_values
+    node_values.pop("use_sim_time", None)
+    return registration_config(preset, values), check_node_values(node_values)
+
+
+def output_options(node_values: dict[str, Any]) -> OutputOptions:
+    """The outputs the node would publish with these node parameters (defaults of NODE_PARAMETERS).
+
+    ``publish_aligned`` is not honoured (replay never writes the aligned cloud) and
+    ``max_input_points`` does not apply (the bag's clouds are read whole)."""
+    settings = {spec.name: node_values.get(spec.name, spec.default) for spec in NODE_PARAMETERS}
+    return OutputOptions(odom_frame=settings["odom_frame"], base_frame=settings["base_frame"],
+                         markers=settings["publish_markers"], aligned=False, tf=settings["publish_tf"],
+                         max_markers=settings["max_markers"])
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns 0 on success, 1 on bad input."""
+    """Command line entry point; returns 0 on success, 1 on bad input, 2 on a bad parameter."""
     options = _parser().parse_args(args)
     try:
         config, node_values = config_from_options(options)
@@ -275,10 +293,13 @@ def main(args: Sequence[str] | None = None) -> int:
         result = replay(
             options.bag, options.out, config, topic=options.topic,
             max_consecutive_rejections=node_values.get("max_consecutive_rejections", DEFAULT_MAX_REJECTIONS),
-            odom_frame=node_values.get("odom_frame", "odom"), ground_truth_poses=truth,
+            output_options=output_options(node_values), ground_truth_poses=truth,
             ground_truth_topic=options.gt_topic, start=options.start, end=options.end, every=options.every,
         )
-    except (BagError, ReplayError, ParameterError, KittiError, MessageError, DescriptorError, CheckpointError) as err:
+    except ParameterError as err:
+        print(f"replay: error: {err}", file=sys.stderr)
+        return 2
+    except (BagError, ReplayError, KittiError, MessageError, DescriptorError, CheckpointError) as err:
         print(f"replay: error: {err}", file=sys.stderr)
         return 1
     counts, metrics = result.counts, result.metrics

@@ -1,6 +1,6 @@
 """Trajectory outputs of an odometry run: TUM / KITTI files, a plot, and ATE / RPE / latency figures.
 
-Poses are 4x4 T_odom_base (metres); stamps are integer nanoseconds (input header stamps).
+Poses are 4x4 T_odom_sensor (metres); stamps are integer nanoseconds (input header stamps).
 """
 
 from __future__ import annotations

@@ -1,4 +1,7 @@
-"""Launch dbenet_register with the shipped parameters and the large-data Fast DDS profile.
+"""Launch dbenet_register with the shipped parameters.
+
+The node itself points Fast DDS at its large-data profile unless FASTRTPS_DEFAULT_PROFILES_FILE or
+FASTDDS_DEFAULT_PROFILES_FILE is set (register_node.use_large_data_profile).
 
     ros2 launch dbenet_ros register.launch.py points:=/kitti/velo/pointcloud
     ros2 launch dbenet_ros register.launch.py mode:=pair params_file:=/path/to/params.yaml
@@ -8,14 +11,13 @@ from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
-from launch.substitutions import EnvironmentVariable, LaunchConfiguration
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 
 def generate_launch_description() -> LaunchDescription:
     share = Path(get_package_share_directory("dbenet_ros"))
-    profile = str(share / "config" / "fastdds_large_data.xml")
     return LaunchDescription([
         DeclareLaunchArgument("params_file", default_value=str(share / "config" / "register_node.yaml"),
                               description="ROS 2 parameters file of dbenet_register"),
@@ -24,8 +26,6 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("source_points", default_value="source_points", description="pair mode source topic"),
         DeclareLaunchArgument("target_points", default_value="target_points", description="pair mode target topic"),
         DeclareLaunchArgument("use_sim_time", default_value="false", description="follow /clock (bag replay)"),
-        SetEnvironmentVariable("FASTRTPS_DEFAULT_PROFILES_FILE",
-                               EnvironmentVariable("FASTRTPS_DEFAULT_PROFILES_FILE", default_value=profile)),
         Node(
             package="dbenet_ros",
             executable="register_node",

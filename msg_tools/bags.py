@@ -31,6 +31,7 @@ from msg_tools.pointcloud2 import DecodedCloud, PointCloud2Error, decode_pointcl
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 BAG_VERSION = 9
 STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+ON_ERROR_CHOICES = ("raise", "report")
 _READ_ERRORS = (
     AnyReaderError,
     Rosbag1ReaderError,
@@ -71,6 +72,18 @@ class BagCloud:
     stamp_ns: int
     frame_id: str
     cloud: DecodedCloud
+
+
+@dataclass(frozen=True)
+class MalformedCloud:
+    """A PointCloud2 of a bag that cannot be decoded: its topic, message index, header stamp (ns),
+    frame and the decoding error, yielded by ``iter_pointclouds(..., on_error="report")``."""
+
+    topic: str
+    index: int
+    stamp_ns: int
+    frame_id: str
+    error: str
 
 
 @contextmanager
@@ -114,14 +127,23 @@ def _choose_pointcloud_topic(reader: AnyReader, path: Path | str, topic: str | N
 
 
 def iter_pointclouds(
-    path: Path | str, topic: str | None = None, start: int | None = None, end: int | None = None, every: int = 1
-) -> Iterator[BagCloud]:
+    path: Path | str,
+    topic: str | None = None,
+    start: int | None = None,
+    end: int | None = None,
+    every: int = 1,
+    on_error: str = "raise",
+) -> Iterator[BagCloud | MalformedCloud]:
     """Decoded PointCloud2 messages of ``topic`` in bag order, from message index ``start`` to ``end``
     (exclusive), every ``every``-th one.
 
     With ``topic=None`` the bag's only PointCloud2 topic is used; a BagError lists the topics when
-    there is none or more than one. A malformed cloud raises BagError naming its index.
+    there is none or more than one. A malformed cloud raises BagError naming its index
+    (``on_error="raise"``), or is yielded as a :class:`MalformedCloud` and reading goes on
+    (``on_error="report"``).
     """
+    if on_error not in ON_ERROR_CHOICES:
+        raise BagError(f"on_error is {on_error!r}; expected one of {list(ON_ERROR_CHOICES)}")
     if every < 1 or (start is not None and start < 0) or (end is not None and end < 0):
         raise BagError(f"invalid selection start={start}, end={end}, every={every} (indices >= 0, every >= 1)")
     with _open_reader(path) as reader:
@@ -130,11 +152,15 @@ def iter_pointclouds(
         selected = islice(enumerate(reader.messages(connections=connections)), start, end, every)
         for index, (connection, _, rawdata) in selected:
             msg = reader.deserialize(rawdata, connection.msgtype)
+            stamp_ns, frame_id = stamp_ns_of(msg.header), msg.header.frame_id
             try:
                 cloud = decode_pointcloud2(msg)
             except PointCloud2Error as err:
-                raise BagError(f"{path}: message {index} on {chosen}: {err}") from err
-            yield BagCloud(topic=chosen, stamp_ns=stamp_ns_of(msg.header), frame_id=msg.header.frame_id, cloud=cloud)
+                if on_error == "raise":
+                    raise BagError(f"{path}: message {index} on {chosen}: {err}") from err
+                yield MalformedCloud(topic=chosen, index=index, stamp_ns=stamp_ns, frame_id=frame_id, error=str(err))
+                continue
+            yield BagCloud(topic=chosen, stamp_ns=stamp_ns, frame_id=frame_id, cloud=cloud)
 
 
 def count_messages(path: Path | str, topic: str) -> int:

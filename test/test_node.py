@@ -7,6 +7,8 @@ import os
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import math  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from xml.etree import ElementTree  # noqa: E402
@@ -26,6 +28,7 @@ from dbenet_core.checkpoints import CheckpointError  # noqa: E402
 from dbenet_core.geometry import transform_errors  # noqa: E402
 from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.synthetic import generate_drive  # noqa: E402
+from dbenet_ros.outputs import twist_of  # noqa: E402
 from dbenet_ros.params import CONFIG_PARAMETERS, ParameterError, preset_parameter_values, registration_config  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
 from dbenet_ros.register_node import PROFILE_VARIABLES, RegisterNode, use_large_data_profile  # noqa: E402
@@ -168,6 +171,7 @@ def test_pair_mode_returns_the_known_transform_in_the_target_frame(context, driv
         time.sleep(1.0)
         status = probe.status_for(target_stamp + 20_000_000)
         poses = probe.outputs("pose")
+        received = node.frames_received
 
     assert len(poses) == 1, "the source without a target within pair_slop is not registered"
     pose = poses[0]
@@ -177,6 +181,8 @@ def test_pair_mode_returns_the_known_transform_in_the_target_frame(context, driv
     assert translation_error < 0.2 and rotation_error < 1.0, (translation_error, rotation_error)
     assert np.linalg.eigvalsh(np.reshape(pose.pose.covariance, (6, 6))).min() > 0
     assert level_of(status) == 0 and int(values_of(status)["inliers"]) > 0
+    assert received == 3, "frames_received counts messages (like frames_dropped), not pairs"
+    assert int(values_of(status)["frames_received"]) >= 2, "target and source were received before the report"
     aligned = probe.outputs("aligned_points")[0]
     assert aligned.header.frame_id == "target_frame" and aligned.width == len(drive.scans[source_index])
     assert probe.outputs("correspondences")[0].markers[0].header.frame_id == "target_frame"
@@ -255,10 +261,11 @@ def test_rejections_publish_no_pose_then_error_and_reinitialise(context, drive) 
     assert probe.stamps("odometry") == [stamps[0], stamps[3]]
 
 
-def test_qos_auto_follows_a_best_effort_publisher(context, drive) -> None:
-    with running(context, input_reliability=ReliabilityPolicy.BEST_EFFORT, qos_reliability="auto", **FAST) as (
-        node, probe,
-    ):
+@pytest.mark.parametrize("use_sim_time", [False, True])
+def test_qos_auto_follows_a_best_effort_publisher(context, drive, use_sim_time) -> None:
+    """With use_sim_time and no /clock the check still runs (steady-clock timer)."""
+    with running(context, input_reliability=ReliabilityPolicy.BEST_EFFORT, qos_reliability="auto",
+                 use_sim_time=use_sim_time, **FAST) as (node, probe):
         subscription = node._inputs[0]
         assert wait_until(lambda: subscription.reliability == ReliabilityPolicy.BEST_EFFORT, 10.0)
         assert wait_until(lambda: probe.publishers["points"].get_subscription_count() > 0, 10.0)
@@ -292,7 +299,8 @@ def test_parameters_load_from_the_shipped_params_file(context) -> None:
         node.destroy_node()
 
 
-@pytest.mark.parametrize(("name", "value"), [("voxel_size", -1.0), ("qos_depth", 50), ("descriptor", "sift")])
+@pytest.mark.parametrize(("name", "value"), [("voxel_size", -1.0), ("qos_depth", 50), ("descriptor", "sift"),
+                                             ("max_consecutive_rejections", 0), ("device", "tpu")])
 def test_out_of_range_parameters_refuse_to_start(context, name, value) -> None:
     with pytest.raises((ParameterError, rclpy.exceptions.ParameterException)):
         RegisterNode(context=context, parameter_overrides=[Parameter(name, value=value)])
@@ -335,3 +343,41 @@ def test_parameter_defaults_come_from_the_preset() -> None:
     assert math.isinf(registration_config("indoor", {}).gates.max_translation)
     with pytest.raises(ParameterError, match="unknown registration parameter"):
         registration_config("outdoor", {"voxel": 1.0})
+
+
+def test_the_worker_survives_a_failing_diagnostics_publisher(context, drive) -> None:
+    with running(context, **FAST) as (node, probe):
+        node.destroy_publisher(node._output_publishers["/diagnostics"])
+        stamps = [stamp_of(drive, i) for i in range(2)]
+        for index, stamp in enumerate(stamps):
+            probe.publish("points", drive.scans[index], stamp)
+            assert wait_until(lambda: node._processed == index + 1, WAIT_S), f"scan {index} not processed"
+        assert wait_until(lambda: probe.stamps("odometry") == stamps, 5.0)
+        assert node._worker.is_alive(), "publishing errors must not end the worker thread"
+
+
+def test_a_model_that_does_not_load_exits_2_with_one_message_and_no_traceback(tmp_path) -> None:
+    missing = tmp_path / "no_such_model.safetensors"
+    completed = subprocess.run(
+        [sys.executable, "-m", "dbenet_ros.register_node", "--ros-args", "-p", "descriptor:=dbenet",
+         "-p", f"model:={missing}"],
+        capture_output=True, text=True, timeout=120, cwd=REPO,
+        env={**os.environ, "ROS_DOMAIN_ID": str(DOMAIN_ID + 1)},
+    )
+    output = completed.stdout + completed.stderr
+    assert completed.returncode == 2, output
+    assert "Traceback" not in output and "cannot start" in output and str(missing) in output
+
+
+def test_the_odometry_twist_is_expressed_in_the_child_frame() -> None:
+    """A quarter turn left while moving 1 m along the previous x axis, in 0.5 s: in the current frame
+    the velocity points along -y, and rotated back it gives the translation."""
+    T_previous_current = np.eye(4)
+    T_previous_current[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    T_previous_current[:3, 3] = (1.0, 0.0, 0.0)
+    covariance = np.diag([1.0, 4.0, 9.0, 0.1, 0.2, 0.3])
+    twist, twist_covariance = twist_of(T_previous_current, covariance, 0.5)
+    assert np.allclose(twist[:3], (0.0, -2.0, 0.0))
+    assert np.allclose(T_previous_current[:3, :3] @ twist[:3] * 0.5, T_previous_current[:3, 3])
+    assert np.allclose(twist[3:], (0.0, 0.0, math.pi))
+    assert np.allclose(np.diag(twist_covariance), np.array([4.0, 1.0, 9.0, 0.2, 0.1, 0.3]) / 0.25)

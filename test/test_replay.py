@@ -13,7 +13,9 @@ from dbenet_core.datasets.kitti import KittiSequence, read_poses
 from dbenet_core.geometry import transform_errors
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
 from dbenet_ros.replay import main as replay_main
-from msg_tools.bags import iter_messages
+from msg_tools.bags import BagCloud, BagWriter, MalformedCloud, iter_messages, iter_pointclouds
+from msg_tools.messages import jazzy_typestore
+from msg_tools.pointcloud2 import encode_pointcloud2
 from msg_tools.kitti2bag import convert
 
 KITTI_00_TIMES = "0.000000e+00\n1.036400e-01\n"
@@ -109,7 +111,60 @@ def test_replay_refuses_bad_inputs_with_a_message(synthetic_bag, tmp_path: Path,
     (tmp_path / "c" / "bag").mkdir(parents=True)
     assert replay_main([str(bag), "--out", str(tmp_path / "c"), *FAST]) == 1
     assert "already exists" in capsys.readouterr().err
-    assert replay_main([str(bag), "--out", str(tmp_path / "d"), "--descriptor", "sift"]) == 1
+    assert replay_main([str(bag), "--out", str(tmp_path / "d"), "--descriptor", "sift"]) == 2
     assert "descriptor" in capsys.readouterr().err
     assert replay_main([str(bag), "--out", str(tmp_path / "e"), "-p", "voxel_size=0.5"]) == 1
     assert "NAME:=VALUE" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("parameter", "named"), [
+    ("voxel_size:=abc", "'voxel_size' is 'abc'"),
+    ("device:=1", "'device' is 1"),
+    ("max_consecutive_rejections:=0", "'max_consecutive_rejections' is 0"),
+    ("publish_tf:=maybe", "'publish_tf' is 'maybe'"),
+])
+def test_replay_refuses_bad_parameter_values_with_exit_2(synthetic_bag, tmp_path: Path, capsys, parameter, named) -> None:
+    bag, _ = synthetic_bag
+    assert replay_main([str(bag), "--out", str(tmp_path / "out"), "--descriptor", "fpfh", "-p", parameter]) == 2
+    err = capsys.readouterr().err
+    assert named in err and err.count("\n") == 1, err
+    assert not (tmp_path / "out" / "bag").exists()
+
+
+def test_a_reinitialisation_is_counted_once_not_as_a_rejection(synthetic_bag, tmp_path: Path) -> None:
+    """Every registration fails the inlier gate; after 1 rejection the next scan re-initialises:
+    first, rejected, re-initialised, rejected."""
+    bag, _ = synthetic_bag
+    out = tmp_path / "out"
+    assert replay_main([str(bag), "--out", str(out), "--end", "4", *FAST, "-p", "min_inliers:=100000000",
+                        "-p", "max_consecutive_rejections:=1"]) == 0
+    counts = json.loads((out / "metrics.json").read_text())["counts"]
+    assert (counts["frames"], counts["accepted"], counts["rejected"], counts["reinitialisations"]) == (4, 0, 2, 1)
+    assert len(np.loadtxt(out / "trajectory_tum.txt", ndmin=2)) == 2, "the first and the re-initialised scan"
+
+
+def test_a_malformed_cloud_is_refused_and_the_replay_goes_on(tmp_path: Path) -> None:
+    store = jazzy_typestore()
+    drive = generate_drive(num_scans=4, seed=5)
+    stamps = [10**9 + round(float(t) * 1e9) for t in drive.times]
+    messages = [encode_pointcloud2(scan[:, :3], stamp_ns=stamp, frame_id="velo_link", flavour=store)
+                for scan, stamp in zip(drive.scans, stamps)]
+    messages[2].data = messages[2].data[:-4]
+    bag, out = tmp_path / "bag", tmp_path / "out"
+    with BagWriter(bag) as writer:
+        for msg, stamp in zip(messages, stamps):
+            writer.write("/points", msg, stamp)
+
+    kinds = [type(item) for item in iter_pointclouds(bag, on_error="report")]
+    assert kinds == [BagCloud, BagCloud, MalformedCloud, BagCloud]
+    assert replay_main([str(bag), "--out", str(out), *FAST, "-p", "publish_markers:=false"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    counts = metrics["counts"]
+    assert (counts["frames"], counts["refused"], counts["accepted"], counts["rejected"]) == (4, 1, 2, 0)
+    assert counts["refused_reasons"][0].startswith("cloud 2: ") and "data length" in counts["refused_reasons"][0]
+    diagnostics = [msg.status[0] for _, _, _, msg in iter_messages(out / "bag", ["/diagnostics"])]
+    assert [status.message.startswith("input refused") for status in diagnostics] == [False, False, True, False]
+    topics = {topic for topic, _, _, _ in iter_messages(out / "bag")}
+    assert "/correspondences" not in topics and "/pose" in topics, "publish_markers:=false is honoured"
+    stamps_out = np.loadtxt(out / "trajectory_tum.txt")[:, 0]
+    assert np.allclose(stamps_out, np.array(stamps)[[0, 1, 3]] * 1e-9)

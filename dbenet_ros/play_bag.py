@@ -34,7 +34,7 @@ from rclpy.utilities import remove_ros_args
 from tqdm import tqdm
 
 from dbenet_ros.recorder import wait_until
-from msg_tools.bags import BagCloud, BagError, count_messages, iter_pointclouds, pointcloud_topics
+from msg_tools.bags import BagCloud, BagError, MalformedCloud, count_messages, iter_pointclouds, pointcloud_topics
 from msg_tools.messages import make_time, rclpy_message_class
 from msg_tools.pointcloud2 import POSITION_NAMES, PointCloud2Error, encode_pointcloud2
 
@@ -103,15 +103,17 @@ def rclpy_cloud(cloud: BagCloud) -> Any:
     return encode_pointcloud2(cloud.cloud.xyz, stamp_ns=cloud.stamp_ns, frame_id=cloud.frame_id, extra_fields=extra)
 
 
-def bag_clouds(bag: Path, topics: Sequence[str]) -> Iterator[BagCloud]:
-    """Clouds of ``topics`` merged in header-stamp order."""
-    streams = [iter_pointclouds(bag, topic) for topic in topics]
+def bag_clouds(bag: Path, topics: Sequence[str]) -> Iterator[BagCloud | MalformedCloud]:
+    """Clouds of ``topics`` merged in header-stamp order; a cloud that does not decode comes as a
+    :class:`MalformedCloud` so that playback can skip it and go on."""
+    streams = [iter_pointclouds(bag, topic, on_error="report") for topic in topics]
     return heapq.merge(*streams, key=lambda cloud: cloud.stamp_ns)
 
 
 def play(bag: Path | str, node: Node, options: PlayOptions) -> int:
     """Publish the bag's clouds on ``node`` paced by their header stamps / ``options.rate``; returns
-    the number of clouds published. Raises BagError for an unreadable bag or unknown topic."""
+    the number of clouds published. A cloud that does not decode is skipped with a warning.
+    Raises BagError for an unreadable bag or unknown topic."""
     bag = Path(bag)
     if not options.rate > 0:
         raise ValueError(f"rate must be positive, got {options.rate}")
@@ -132,6 +134,9 @@ def play(bag: Path | str, node: Node, options: PlayOptions) -> int:
     published = 0
     first_stamp_ns = started = None
     for cloud in tqdm(bag_clouds(bag, topics), total=total, desc="play_bag", unit="cloud"):
+        if isinstance(cloud, MalformedCloud):
+            node.get_logger().warning(f"skipping malformed cloud {cloud.index} on {cloud.topic}: {cloud.error}")
+            continue
         if first_stamp_ns is None:
             first_stamp_ns, started = cloud.stamp_ns, time.monotonic()
         delay = started + (cloud.stamp_ns - first_stamp_ns) * 1e-9 / options.rate - time.monotonic()

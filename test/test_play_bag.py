@@ -19,12 +19,12 @@ import rclpy  # noqa: E402
 from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence  # noqa: E402
 from dbenet_ros.play_bag import PlayOptions, parse_remaps, play  # noqa: E402
+from bag_helpers import write_drive_bag  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
-from msg_tools.bags import BagWriter, iter_pointclouds  # noqa: E402
+from msg_tools.bags import iter_pointclouds  # noqa: E402
 from msg_tools.kitti2bag import POINTCLOUD_TOPIC, convert  # noqa: E402
 from msg_tools.messages import stamp_ns_of  # noqa: E402
-from msg_tools.messages import jazzy_typestore  # noqa: E402
-from msg_tools.pointcloud2 import decode_pointcloud2, encode_pointcloud2  # noqa: E402
+from msg_tools.pointcloud2 import decode_pointcloud2  # noqa: E402
 from msg_tools.poses import pose_msg_to_matrix  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -76,16 +76,8 @@ def test_play_republishes_clouds_with_their_fields_stamps_and_clock(drive_bag, c
 
 
 def test_a_malformed_cloud_is_skipped_and_playback_goes_on(tmp_path: Path, context) -> None:
-    store = jazzy_typestore()
-    drive = generate_drive(num_scans=4, seed=5)
-    stamps = [10**9 + round(float(t) * 1e9) for t in drive.times]
-    messages = [encode_pointcloud2(scan[:, :3], stamp_ns=stamp, frame_id="velo_link", flavour=store)
-                for scan, stamp in zip(drive.scans, stamps)]
-    messages[1].data = messages[1].data[:-4]
     bag = tmp_path / "bag"
-    with BagWriter(bag) as writer:
-        for msg, stamp in zip(messages, stamps):
-            writer.write("/points", msg, stamp)
+    stamps = write_drive_bag(bag, num_scans=4, malformed={1})
     recorder_node = rclpy.create_node("dbenet_play_malformed_probe", context=context)
     player = rclpy.create_node("dbenet_play_malformed", context=context)
     recorder = TopicRecorder(recorder_node, {"/points": "sensor_msgs/msg/PointCloud2"})

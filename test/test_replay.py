@@ -9,13 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bag_helpers import write_drive_bag
 from dbenet_core.datasets.kitti import KittiSequence, read_poses
 from dbenet_core.geometry import transform_errors
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
 from dbenet_ros.replay import main as replay_main
-from msg_tools.bags import BagCloud, BagWriter, MalformedCloud, iter_messages, iter_pointclouds
-from msg_tools.messages import jazzy_typestore
-from msg_tools.pointcloud2 import encode_pointcloud2
+from msg_tools.bags import BagCloud, MalformedCloud, iter_messages, iter_pointclouds
 from msg_tools.kitti2bag import convert
 
 KITTI_00_TIMES = "0.000000e+00\n1.036400e-01\n"
@@ -144,16 +143,8 @@ def test_a_reinitialisation_is_counted_once_not_as_a_rejection(synthetic_bag, tm
 
 
 def test_a_malformed_cloud_is_refused_and_the_replay_goes_on(tmp_path: Path) -> None:
-    store = jazzy_typestore()
-    drive = generate_drive(num_scans=4, seed=5)
-    stamps = [10**9 + round(float(t) * 1e9) for t in drive.times]
-    messages = [encode_pointcloud2(scan[:, :3], stamp_ns=stamp, frame_id="velo_link", flavour=store)
-                for scan, stamp in zip(drive.scans, stamps)]
-    messages[2].data = messages[2].data[:-4]
     bag, out = tmp_path / "bag", tmp_path / "out"
-    with BagWriter(bag) as writer:
-        for msg, stamp in zip(messages, stamps):
-            writer.write("/points", msg, stamp)
+    stamps = write_drive_bag(bag, num_scans=4, malformed={2})
 
     kinds = [type(item) for item in iter_pointclouds(bag, on_error="report")]
     assert kinds == [BagCloud, BagCloud, MalformedCloud, BagCloud]

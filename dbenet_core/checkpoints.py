@@ -165,7 +165,10 @@ def _read_pth(path: Path, allow_unsafe_pickle: bool) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} not found")
     try:
-        content = torch.load(path, map_location="cpu", weights_only=not allow_unsafe_pickle)
+        if allow_unsafe_pickle:  # the caller's explicit opt-in for a file they trust
+            content = torch.load(path, map_location="cpu", weights_only=False)
+        else:
+            content = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
         raise CheckpointError(
             f"{path} stores Python objects besides tensors (e.g. a training config), which only unsafe "

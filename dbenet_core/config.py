@@ -52,10 +52,19 @@ class DescriptorConfig:
 
 @dataclass
 class MatchConfig:
-    """Feature matching: mutual nearest neighbours, optional random keypoint sampling."""
+    """Feature matching: mutual nearest neighbours between ``num_keypoints`` keypoints sampled at
+    random (seeded) on each side; ``None`` matches every keypoint.
+
+    5000 is the 3DMatch protocol's sample. Matching cost grows with the product of the two counts
+    (20k x 20k keypoints of a KITTI scan pair: about 1 s on 2 cores; 5000 x 5000: about 0.1 s). On
+    the 40-scan synthetic drive (outdoor preset, ICP refinement) 5000 gave the same ATE as all
+    keypoints for DBENet and FPFH (0.0108 / 0.0063 m); on the KITTI pair both still register to
+    0.03 deg / 4 mm. Without refinement, fewer matches mean fewer RANSAC inliers (KITTI pair:
+    about 280 instead of 2537).
+    """
 
     mutual: bool = True
-    num_keypoints: int | None = None
+    num_keypoints: int | None = 5000
     seed: int = 0
 
 

@@ -1,20 +1,71 @@
 """Correspondences in feature space: nearest neighbours (mutual filter on by default) and random
-keypoint sampling (the 3DMatch protocol samples 5000 keypoints per fragment)."""
+keypoint sampling (the 3DMatch protocol samples 5000 keypoints per fragment).
+
+Nearest neighbours are exact (Euclidean, brute force) and computed with blocked matrix products in
+PyTorch: ``|a - b|^2 = |a|^2 - 2 a.b + |b|^2``, one block of query rows at a time, so the distance
+matrix never exists whole and both directions of the mutual test come out of the same products.
+A k-d tree is no help here: in 32 or 33 dimensions it degenerates towards brute force with a much
+worse constant (scipy's cKDTree took 5.5 to 12 s for 20k x 20k 32-d descriptors on 2 cores, the
+blocked products about 1 s; ``bench/registration.py`` measures both).
+
+Precision: the expansion loses ``|a|^2 * 2^-24`` of float32 to cancellation, harmless for unit-norm
+descriptors (the network's: disagreements with a k-d tree only on ties within 1e-5) but not for
+FPFH histograms (norms near 100, near-duplicate descriptors 0.01 apart: 3.5 % of KITTI matches
+changed). Descriptors longer than :data:`FLOAT32_MAX_NORM` are therefore matched in float64.
+"""
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+import torch
 
 from dbenet_core.config import MatchConfig
 from dbenet_core.geometry import random_sample_indices
 
+BLOCK_ELEMENTS = 1 << 22
+"""Entries of one block of the distance matrix (16 MiB of float32): large enough for an efficient
+matrix product, small enough to stay near the CPU caches."""
 
-def nearest_neighbours(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
-    """For each row of ``queries [Q, D]`` the index of its nearest row of ``database [B, D]``
-    (exact Euclidean nearest neighbour in feature space, scipy cKDTree on all cores)."""
-    _, indices = cKDTree(np.asarray(database, dtype=np.float32)).query(np.asarray(queries, dtype=np.float32), workers=-1)
-    return np.asarray(indices, dtype=np.int64)
+FLOAT32_MAX_NORM = 2.0
+"""Largest descriptor norm matched in float32; longer descriptors are matched in float64."""
+
+
+def _as_tensors(queries: np.ndarray, database: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both descriptor sets as tensors of one dtype: float32 when every norm is at most
+    :data:`FLOAT32_MAX_NORM`, else float64."""
+    query, base = (torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32)) for d in (queries, database))
+    longest = max(float(torch.linalg.vector_norm(d, dim=1).max()) for d in (query, base))
+    if longest > FLOAT32_MAX_NORM:
+        query, base = query.double(), base.double()
+    return query, base
+
+
+def nearest_neighbour_pairs(queries: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact Euclidean nearest neighbours both ways between ``queries [Q, D]`` and ``database [B, D]``.
+
+    Returns ``(forward [Q], backward [B])``: ``forward[i]`` is the row of ``database`` nearest to
+    query ``i`` and ``backward[j]`` the query nearest to database row ``j`` (int64). Both must be
+    non-empty.
+    """
+    query, base = _as_tensors(queries, database)
+    if query.shape[1] != base.shape[1]:
+        raise ValueError(f"descriptor widths differ: {query.shape[1]} (queries) vs {base.shape[1]} (database)")
+    query_norms, base_norms = query.square().sum(1), base.square().sum(1)
+    forward = torch.empty(len(query), dtype=torch.int64)
+    best_distance = torch.full((len(base),), torch.inf, dtype=base.dtype)
+    backward = torch.zeros(len(base), dtype=torch.int64)
+    rows = max(1, BLOCK_ELEMENTS // max(1, len(base)))
+    with torch.no_grad():
+        for start in range(0, len(query), rows):
+            block = slice(start, start + rows)
+            distances = torch.addmm(base_norms[None, :], query[block], base.T, alpha=-2.0)
+            distances += query_norms[block, None]
+            forward[block] = distances.argmin(dim=1)
+            block_best, block_arg = distances.min(dim=0)
+            better = block_best < best_distance
+            best_distance = torch.where(better, block_best, best_distance)
+            backward = torch.where(better, block_arg + start, backward)
+    return forward.numpy(), backward.numpy()
 
 
 def match_features(
@@ -24,10 +75,9 @@ def match_features(
     nearest target descriptor, kept only when the source is also the target's nearest if ``mutual``."""
     if len(source_descriptors) == 0 or len(target_descriptors) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    forward = nearest_neighbours(source_descriptors, target_descriptors)
+    forward, backward = nearest_neighbour_pairs(source_descriptors, target_descriptors)
     source_indices = np.arange(len(source_descriptors))
     if mutual:
-        backward = nearest_neighbours(target_descriptors, source_descriptors)
         source_indices = source_indices[backward[forward] == source_indices]
     return source_indices.astype(np.int64), forward[source_indices].astype(np.int64)
 

@@ -30,6 +30,7 @@ from dbenet_core.geometry import (
     voxel_downsample,
 )
 from dbenet_core.io import PointCloudIOError, read_points, read_transform, write_points
+from dbenet_core import matching
 from dbenet_core.matching import correspondences, match_features
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.registration import Odometry, RegistrationError, compute_features, register
@@ -167,6 +168,36 @@ def test_mutual_matching_keeps_only_mutual_nearest_neighbours():
     assert list(zip(source_indices, target_indices)) == [(0, 2), (1, 1), (2, 0)]
     all_source, all_target = match_features(source, target, mutual=False)
     assert list(zip(all_source, all_target)) == [(0, 2), (1, 1), (2, 0), (3, 1)]
+
+
+def _brute_force_nearest(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+    distances = np.linalg.norm(queries.astype(np.float64)[:, None] - database.astype(np.float64)[None], axis=2)
+    return distances.argmin(axis=1)
+
+
+@pytest.mark.parametrize("kind", ["unit", "histogram"])
+def test_blocked_nearest_neighbours_are_exact_in_both_directions(kind, monkeypatch):
+    """Blocks smaller than the database (several blocks, a ragged last one) give the exact
+    neighbours both ways; FPFH-like histograms (norm ~100, near-duplicates 1e-3 apart, where
+    float32 expansion cancels) are still exact because they are matched in float64."""
+    rng = np.random.default_rng(3)
+    if kind == "unit":
+        queries, database = rng.normal(size=(301, 32)), rng.normal(size=(257, 32))
+        queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+        database /= np.linalg.norm(database, axis=1, keepdims=True)
+    else:
+        database = rng.random((257, 33)) * 30.0
+        queries = database[rng.integers(0, 257, 301)] + rng.normal(scale=1e-3, size=(301, 33))
+    queries, database = queries.astype(np.float32), database.astype(np.float32)
+    monkeypatch.setattr(matching, "BLOCK_ELEMENTS", 257 * 40)
+    forward, backward = matching.nearest_neighbour_pairs(queries, database)
+    assert np.array_equal(forward, _brute_force_nearest(queries, database))
+    assert np.array_equal(backward, _brute_force_nearest(database, queries))
+
+
+def test_matching_rejects_descriptors_of_different_widths():
+    with pytest.raises(ValueError, match="widths differ"):
+        matching.nearest_neighbour_pairs(np.zeros((3, 32), np.float32), np.zeros((3, 33), np.float32))
 
 
 def test_keypoint_sampling_is_seeded_and_bounded():

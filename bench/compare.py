@@ -106,6 +106,9 @@ class Outcome:
     success: bool
     accepted: bool | None = None
     stages: dict[str, float] = field(default_factory=dict)
+    seed_successes: int | None = None
+    seed_accepted: int | None = None
+    seeds: int | None = None
 
 
 def require_peer(module: str) -> Any:
@@ -282,8 +285,24 @@ def timed_register(source: np.ndarray, target: np.ndarray, config: RegistrationC
     return results[0], {key: float(np.median([run[key] for run in runs])) for key in runs[0]}
 
 
-def run_pairs(descriptors: Descriptors, repeats: int, threads: int, seed: int) -> list[Outcome]:
-    """Every method on every real pair; times are medians over ``repeats``."""
+def seed_outcomes(source: np.ndarray, target: np.ndarray, config: RegistrationConfig, protocol: str,
+                  truth: np.ndarray, seeds: int) -> tuple[int, int]:
+    """Successes and acceptances of ``register`` over keypoint-sampling / RANSAC seeds 0 .. seeds-1
+    (features computed once): one seed's outcome on a pair whose inlier ratio is below 1 % is a coin toss."""
+    source_features, target_features = compute_features(source, config, "source"), compute_features(target, config, "target")
+    successes = accepted = 0
+    for seed in range(seeds):
+        seeded = config.replace(match=dataclasses.replace(config.match, seed=seed),
+                                ransac=dataclasses.replace(config.ransac, seed=seed))
+        result = register(None, None, seeded, source_features=source_features, target_features=target_features)
+        successes += is_success(protocol, result.transformation, truth)[2]
+        accepted += result.accepted
+    return successes, accepted
+
+
+def run_pairs(descriptors: Descriptors, repeats: int, threads: int, seed: int, ransac_seeds: int) -> list[Outcome]:
+    """Every method on every real pair; times are medians over ``repeats``; the descriptor methods'
+    success is also counted over ``ransac_seeds`` seeds."""
     outcomes = []
     for pair in tqdm(PAIRS, desc="real pairs", unit="pair"):
         source, target = read_points(DATA / pair.source), read_points(DATA / pair.target)
@@ -294,8 +313,10 @@ def run_pairs(descriptors: Descriptors, repeats: int, threads: int, seed: int) -
                 continue
             clock = descriptors.clocks.get(pair.preset) if method == "dbenet" else None
             result, stages = timed_register(source, target, configs[pair.preset], clock, repeats)
+            successes, accepted = seed_outcomes(source, target, configs[pair.preset], protocol, truth, ransac_seeds)
             outcomes.append(outcome(method, pair.name, protocol, result.transformation, truth, stages["total"],
-                                    accepted=result.accepted, stages=stages))
+                                    accepted=result.accepted, stages=stages, seed_successes=successes,
+                                    seed_accepted=accepted, seeds=ransac_seeds))
         voxel = preset(pair.preset).voxel_size
         prepared = [[gicp_prepare(cloud, voxel, threads) for cloud in (source, target)] for _ in range(repeats)]
         preparation = float(np.median([s.seconds + t.seconds for s, t in prepared]))
@@ -407,10 +428,9 @@ def drive_identity(scans: list[np.ndarray], truth: np.ndarray) -> Trajectory:
     return Trajectory("identity", frames, np.repeat(np.eye(4)[None], len(scans), axis=0))
 
 
-def run_drive(descriptors: Descriptors, num_scans: int, seed: int, threads: int) -> tuple[list[Trajectory], np.ndarray]:
-    """Every method over a synthetic drive of ``num_scans``; returns the trajectories and the
-    ground-truth poses ``T_first_sensor``."""
-    drive = generate_drive(num_scans=num_scans, seed=seed, progress=True)
+def run_drive(descriptors: Descriptors, drive: Any, threads: int) -> tuple[list[Trajectory], np.ndarray]:
+    """Every method over a synthetic ``drive``; returns the trajectories and the ground-truth
+    poses ``T_first_sensor``."""
     scans = [scan[:, :3] for scan in drive.scans]
     truth = drive_truth(drive.poses)
     trajectories = [drive_odometry(method, configs["outdoor"], descriptors.clocks.get("outdoor") if method == "dbenet"
@@ -420,6 +440,26 @@ def run_drive(descriptors: Descriptors, num_scans: int, seed: int, threads: int)
     trajectories.append(drive_kiss_icp(scans, truth, threads))
     trajectories.append(drive_identity(scans, truth))
     return trajectories, truth
+
+
+def run_replay(descriptors: Descriptors, drive: Any) -> dict[str, dict[str, Any]]:
+    """The node's code path offline: the drive written as a rosbag2 (KITTI layout -> kitti2bag) and
+    run through ``dbenet_ros.replay.replay`` (bag reading, PointCloud2 decoding, ``Odometry``, output
+    messages written to a bag) per descriptor method with the outdoor preset; returns its per-frame
+    latency (ms), counts and trajectory errors."""
+    import tempfile
+
+    from dbenet_ros.demo import write_drive_bag
+    from dbenet_ros.replay import replay
+
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="dbenet_compare_") as folder:
+        bag, _, truth = write_drive_bag(drive, Path(folder))
+        for method, configs in descriptors.configs.items():
+            if "outdoor" in configs:
+                metrics = replay(bag, Path(folder) / f"replay_{method}", configs["outdoor"], ground_truth_poses=truth).metrics
+                results[method] = {key: metrics.get(key) for key in ("latency", "counts", "ate_m", "rpe_translation_m")}
+    return results
 
 
 def trajectory_summary(trajectory: Trajectory, truth: np.ndarray) -> dict[str, Any]:
@@ -576,13 +616,14 @@ def pair_section(outcomes: list[dict[str, Any]], ratios: dict[str, float], refer
     ratios, then the stages of the descriptor methods."""
     reference_seconds = {item["case"]: item["seconds"] for item in outcomes if item["method"] == reference}
     rows = [[item["case"], item["method"], item["seconds"], ratios_of(item, reference_seconds),
-             item["rotation_error_deg"], item["translation_error"], yes_no(item["success"]), yes_no(item["accepted"])]
-            for item in outcomes]
+             item["rotation_error_deg"], item["translation_error"], yes_no(item["success"]), yes_no(item["accepted"]),
+             seed_counts(item)] for item in outcomes]
     described = [item for item in outcomes if item["method"] in ("dbenet", "fpfh")]
     stage_names = list(dict.fromkeys(key for item in described for key in item["stages"]))
     stages = [[item["case"], item["method"]] + [item["stages"].get(name) for name in stage_names] for item in described]
     return "\n\n".join([
-        table(["pair", "method", "time s", f"x {reference}", "RE deg", "TE m", "success", "accepted"], rows),
+        table(["pair", "method", "time s", f"x {reference}", "RE deg", "TE m", "success", "accepted",
+               "success / accepted over seeds"], rows),
         f"Median per-pair time ratio to {reference} (below 1: faster than {reference}) and successes:",
         table(["method", f"median time / {reference}", "successes"], [
             [method, ratios.get(method), f"{sum(item['success'] for item in own)} / {len(own)}"]
@@ -606,6 +647,13 @@ def ratios_of(item: dict[str, Any], reference_seconds: dict[str, float]) -> floa
     if item["method"] == "identity" or item["case"] not in reference_seconds:
         return None
     return item["seconds"] / reference_seconds[item["case"]]
+
+
+def seed_counts(item: dict[str, Any]) -> str | None:
+    """``successes / accepted of seeds`` of a descriptor method's outcome (None for the others)."""
+    if item.get("seeds") is None:
+        return None
+    return f"{item['seed_successes']} / {item['seed_accepted']} of {item['seeds']}"
 
 
 def yes_no(flag: bool | None) -> str | None:
@@ -635,8 +683,8 @@ def scaling_section(rows: list[dict[str, Any]]) -> str:
                   "RSS before MiB", "peak RSS MiB", "added MiB"], body)
 
 
-def markdown(report: dict[str, Any]) -> str:
-    """The whole report as Markdown."""
+def markdown(report: dict[str, Any], baseline: dict[str, Any] | None = None) -> str:
+    """The whole report as Markdown (with a before / after section when ``baseline`` is given)."""
     pair_reference, drive_reference, machine = report["pair_reference"], report["drive_reference"], report["machine"]
     versions = ", ".join(f"{name} {version}" for name, version in report["versions"].items())
     dbenet_line = f"dbenet models: {report['models']}."
@@ -659,11 +707,13 @@ def markdown(report: dict[str, Any]) -> str:
         "then the median; below 1 the method is faster than the reference.",
         "## Where the reference is slower",
         "\n".join(slower) or "- The reference is not slower than any peer here.",
+        *(["## Before and after", baseline_section(report, baseline)] if baseline is not None else []),
         "## Real pairs",
         "Pair mode: every method starts from the raw points of both clouds (dbenet / FPFH: `register()` with the "
         "preset's RANSAC; small_gicp: `preprocess_points` of both at the preset voxel + `align`, GICP, correspondences "
         f"within {GICP_DISTANCE['indoor']} m indoor / {GICP_DISTANCE['outdoor']} m outdoor). Runs per pair: "
-        f"{report['repeats']} (median). The KITTI reference is the ICP-refined `T_velo1_to_velo0_icp.txt`; the "
+        f"{report['repeats']} (median); `success / accepted over seeds` repeats the registration with keypoint-sampling "
+        f"and RANSAC seeds 0 .. {report['ransac_seeds'] - 1} on the same features. The KITTI reference is the ICP-refined `T_velo1_to_velo0_icp.txt`; the "
         "ground-truth rotations are projected onto SO(3).",
         pair_section(report["pair_outcomes"], report["pair_ratios"], pair_reference),
         f"## Synthetic drive ({report['scans']} scans, seed {report['seed']})",
@@ -673,6 +723,11 @@ def markdown(report: dict[str, Any]) -> str:
         "KISS-ICP `register_frame` (scan-to-map, deskew off). ATE after SE(3) alignment; RPE over 1 frame.",
         drive_section(report["drive_summaries"], report["drive_ratios"], drive_reference,
                       report["drive_reference_stages"]),
+        "### The node's code path: `replay` over the drive as a rosbag2",
+        "The same drive written in the KITTI layout, converted by `kitti2bag` and replayed offline with "
+        "`dbenet_ros.replay.replay` (outdoor preset): bag reading, PointCloud2 decoding, `Odometry`, and every output "
+        "message written to a bag. Latency: per frame, from the decoded cloud to the written outputs.",
+        replay_section(report["replay"]),
         "## Scaling of the outdoor pipeline (KITTI 1->0)",
         "Both scans subsampled (seeded) to 25 / 50 % or stacked with a copy jittered by "
         f"{100 * SCALING_JITTER:.0f} cm (200 %). Each case runs in its own subprocess; peak RSS is that process's "
@@ -683,6 +738,76 @@ def markdown(report: dict[str, Any]) -> str:
         f"![scaling]({report['plot']})",
         scaling_section(report["scaling"]),
     ]) + "\n"
+
+
+def replay_section(replays: dict[str, dict[str, Any]]) -> str:
+    """Table of the offline replays of the drive bag: per-frame latency and trajectory errors."""
+    rows = [[method, item["counts"]["frames"], item["counts"]["accepted"], item["counts"]["rejected"],
+             item["latency"]["p50_ms"], item["latency"]["p95_ms"], item["latency"]["max_ms"],
+             (item.get("ate_m") or {}).get("rmse"), (item.get("rpe_translation_m") or {}).get("rmse")]
+            for method, item in replays.items()]
+    return table(["method", "frames", "accepted", "rejected", "latency p50 ms", "latency p95 ms", "latency max ms",
+                  "ATE RMSE m", "RPE m/frame"], rows)
+
+
+def speedup(before: float | None, after: float | None) -> str | None:
+    """``before / after`` as ``N.Nx`` (None when either is missing or after is zero)."""
+    if before is None or after is None or after <= 0.0:
+        return None
+    return f"{before / after:.1f}x"
+
+
+def baseline_section(report: dict[str, Any], baseline: dict[str, Any]) -> str:
+    """Before / after tables of the descriptor methods against an earlier run's report: real-pair
+    totals, stages and success, drive frame times and ATE, and the 100 % scaling case."""
+    def keyed(outcomes: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
+        return {(item["case"], item["method"]): item for item in outcomes if item["method"] in ("dbenet", "fpfh")}
+
+    old, new = keyed(baseline["pair_outcomes"]), keyed(report["pair_outcomes"])
+    stage_names = ("features", "matching", "ransac", "refine", "total")
+    pair_rows = []
+    for key, item in new.items():
+        before = old.get(key)
+        if before is None:
+            continue
+        pair_rows.append([key[0], key[1]] + [f"{before['stages'].get(name, 0.0):.3f} -> {item['stages'][name]:.3f}"
+                                            for name in stage_names]
+                         + [speedup(before["seconds"], item["seconds"]),
+                            f"{yes_no(before['success'])} -> {yes_no(item['success'])}",
+                            f"{before['rotation_error_deg']:.2f} / {before['translation_error']:.3f} -> "
+                            f"{item['rotation_error_deg']:.2f} / {item['translation_error']:.3f}"])
+    drive_rows = []
+    for method, item in report["drive_summaries"].items():
+        before = baseline["drive_summaries"].get(method)
+        if before is None or method not in ("dbenet", "fpfh"):
+            continue
+        drive_rows.append([method, f"{before['median_s']:.3f} -> {item['median_s']:.3f}",
+                           speedup(before["median_s"], item["median_s"]),
+                           f"{before['p95_s']:.3f} -> {item['p95_s']:.3f}",
+                           f"{before['ate_rmse']:.3f} -> {item['ate_rmse']:.3f}",
+                           f"{percent(before['accepted_rate'])} -> {percent(item['accepted_rate'])}"])
+    old_stages, new_stages = baseline["drive_reference_stages"], report["drive_reference_stages"]
+    stage_rows = [[name, old_stages.get(name), value, speedup(old_stages.get(name), value)]
+                  for name, value in new_stages.items()]
+    full = {(row["method"], row["fraction"]): row for row in baseline["scaling"]}
+    scaling_rows = [[row["method"], f"{100 * row['fraction']:.0f} %",
+                     f"{full[key]['frame_latency_s']:.3f} -> {row['frame_latency_s']:.3f}",
+                     speedup(full[key]["frame_latency_s"], row["frame_latency_s"]),
+                     f"{full[key]['peak_rss_mib']:.0f} -> {row['peak_rss_mib']:.0f}"]
+                    for row in report["scaling"] if (key := (row["method"], row["fraction"])) in full]
+    return "\n\n".join([
+        f"Baseline: the run of {baseline['started']} (`{baseline['command']}`), same machine; `before -> after` "
+        "in seconds unless marked. Speed-ups are of whole-call times; the machine's load differs between the runs.",
+        "Real pairs (stages in seconds, `features` = both clouds):",
+        table(["pair", "method"] + [f"{name} s" for name in stage_names] + ["speed-up", "success", "RE deg / TE m"],
+              pair_rows),
+        "Drive (odometry frames):",
+        table(["method", "median frame s", "speed-up", "p95 frame s", "ATE RMSE m", "accepted"], drive_rows),
+        f"Median stages of a {report['drive_reference']} odometry frame:",
+        table(["stage", "before s", "after s", "speed-up"], stage_rows),
+        "Scaling cases (KITTI 1->0, frame latency s; peak RSS MiB):",
+        table(["method", "of the scan", "frame latency s", "speed-up", "peak RSS MiB"], scaling_rows),
+    ])
 
 
 def machine(threads: int) -> dict[str, Any]:
@@ -699,8 +824,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     models = {"indoor": args.indoor_model, "outdoor": args.outdoor_model}
     descriptors = load_descriptors(models)
     pair_reference, drive_reference = descriptors.reference(("indoor", "outdoor")), descriptors.reference(("outdoor",))
-    pair_outcomes = run_pairs(descriptors, args.repeats, args.threads, args.seed)
-    trajectories, truth = run_drive(descriptors, args.scans, args.seed, args.threads)
+    pair_outcomes = run_pairs(descriptors, args.repeats, args.threads, args.seed, args.ransac_seeds)
+    drive = generate_drive(num_scans=args.scans, seed=args.seed, progress=True)
+    trajectories, truth = run_drive(descriptors, drive, args.threads)
+    replays = run_replay(descriptors, drive)
     frames = [frame for trajectory in trajectories for frame in trajectory.frames]
     reference_frames = next(t.frames for t in trajectories if t.method == drive_reference)
     drive_stages = {key: float(np.median([frame.stages[key] for frame in reference_frames]))
@@ -717,7 +844,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "pair_ratios": median_ratios(pair_outcomes, pair_reference),
         "drive_summaries": {t.method: trajectory_summary(t, truth) for t in trajectories},
         "drive_ratios": median_ratios(frames, drive_reference), "drive_reference_stages": drive_stages,
-        "drive_frames": [dataclasses.asdict(frame) for frame in frames],
+        "drive_frames": [dataclasses.asdict(frame) for frame in frames], "replay": replays,
+        "ransac_seeds": args.ransac_seeds,
         "scaling": scaling, "plot": os.path.relpath(args.plot, args.markdown.parent), "models": models,
         "wall_s": time.perf_counter() - wall,
     }
@@ -729,14 +857,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, default=3, help="runs per real pair (medians)")
     parser.add_argument("--threads", type=int, default=2, help="threads of every method")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--ransac-seeds", type=int, default=5,
+                        help="keypoint-sampling / RANSAC seeds whose successes are counted on the real pairs")
+    parser.add_argument("--baseline", type=Path, default=ROOT / "docs" / "benchmarks" / "compare_baseline.json",
+                        help="an earlier run's JSON report, shown before / after this one (skipped when missing)")
     parser.add_argument("--indoor-model", default="indoor", help="shipped model name or checkpoint path")
     parser.add_argument("--outdoor-model", default="outdoor", help="shipped model name or checkpoint path")
     parser.add_argument("--markdown", type=Path, default=ROOT / "docs" / "benchmarks" / "compare.md")
     parser.add_argument("--plot", type=Path, default=ROOT / "docs" / "images" / "compare_scaling.png")
     parser.add_argument("--scaling-case", nargs=2, metavar=("METHOD", "FRACTION"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.scans < 2 or args.repeats < 1 or args.threads < 1:
-        parser.error("need --scans >= 2, --repeats >= 1 and --threads >= 1")
+    if args.scans < 2 or args.repeats < 1 or args.threads < 1 or args.ransac_seeds < 1:
+        parser.error("need --scans >= 2, --repeats >= 1, --threads >= 1 and --ransac-seeds >= 1")
     args.command = ".venv/bin/python bench/compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
     return args
 
@@ -752,7 +884,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"the shared real data is not at {DATA} (see ../shared/data/README.md)")
     report = run(args)
     plot_scaling(report["scaling"], args.plot)
-    text = markdown(report)
+    baseline = json.loads(args.baseline.read_text()) if args.baseline.is_file() else None
+    text = markdown(report, baseline)
     args.markdown.parent.mkdir(parents=True, exist_ok=True)
     args.markdown.write_text(text)
     args.markdown.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")

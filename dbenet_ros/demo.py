@@ -51,10 +51,17 @@ def shipped_descriptor(model: str) -> tuple[str, str]:
 
 def make_drive_bag(out_dir: Path, num_scans: int, seed: int) -> tuple[Path, np.ndarray, np.ndarray]:
     """Synthetic drive -> KITTI folder -> rosbag2; returns (bag, header stamps ns, ground-truth poses)."""
-    from dbenet_core.synthetic import generate_drive, write_kitti_sequence
+    from dbenet_core.synthetic import generate_drive
+
+    return write_drive_bag(generate_drive(num_scans=num_scans, seed=seed, progress=True), out_dir)
+
+
+def write_drive_bag(drive: Any, out_dir: Path) -> tuple[Path, np.ndarray, np.ndarray]:
+    """A :class:`~dbenet_core.synthetic.Drive` -> ``out_dir/kitti`` (KITTI layout) -> rosbag2
+    ``out_dir/drive_bag`` (replaced); returns (bag, header stamps ns, ground-truth poses T_first_velo)."""
+    from dbenet_core.synthetic import write_kitti_sequence
     from msg_tools.kitti2bag import convert
 
-    drive = generate_drive(num_scans=num_scans, seed=seed, progress=True)
     sequence = write_kitti_sequence(drive, out_dir / "kitti")
     bag = out_dir / "drive_bag"
     if bag.exists():

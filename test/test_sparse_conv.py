@@ -16,6 +16,7 @@ from dbenet_core.sparse import (
     cat,
     quantize,
 )
+from dbenet_core.sparse import conv as conv_module
 from dbenet_core.sparse import kernel_map as kernel_map_module
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -54,6 +55,17 @@ def gather_dense(grid: torch.Tensor, coords: torch.Tensor, spacing: int) -> torc
     return grid.permute(0, 2, 3, 4, 1)[coords[:, 0], cells[:, 0], cells[:, 1], cells[:, 2]]
 
 
+@pytest.fixture(params=["per_offset", "implicit"])
+def gemm_path(request, monkeypatch):
+    """Force one evaluation of the convolution sum (implicit GEMM in blocks of 37 output rows)."""
+    if request.param == "per_offset":
+        monkeypatch.setattr(conv_module, "IMPLICIT_GEMM_CHANNELS", 0)
+    else:
+        monkeypatch.setattr(conv_module, "IMPLICIT_GEMM_CHANNELS", 1 << 40)
+        monkeypatch.setattr(conv_module, "IMPLICIT_GEMM_ROWS", 37)
+    return request.param
+
+
 def assert_matches_dense(sparse_out, dense_fn, x_feats, conv, out_spacing):
     """Forward values at the output sites and gradients of feats and weight equal the dense reference."""
     probe = torch.randn_like(sparse_out.feats)
@@ -72,7 +84,7 @@ def assert_matches_dense(sparse_out, dense_fn, x_feats, conv, out_spacing):
     ("kernel_size", "stride", "tensor_stride"),
     [(1, 1, 1), (3, 1, 1), (5, 1, 1), (7, 1, 1), (3, 1, 2), (3, 2, 1), (5, 2, 1), (2, 2, 1), (3, 2, 2), (1, 2, 1)],
 )
-def test_convolution_matches_dense_conv3d(device, kernel_size, stride, tensor_stride):
+def test_convolution_matches_dense_conv3d(device, kernel_size, stride, tensor_stride, gemm_path):
     coords = random_sites(tensor_stride, device)
     feats = torch.randn(len(coords), 3, device=device, requires_grad=True)
     conv = SparseConv3d(3, 4, kernel_size, stride=stride).to(device)
@@ -96,7 +108,7 @@ def test_convolution_matches_dense_conv3d(device, kernel_size, stride, tensor_st
 @pytest.mark.parametrize(
     ("kernel_size", "stride", "tensor_stride"), [(1, 2, 1), (3, 2, 1), (5, 2, 1), (3, 2, 2), (3, 1, 1), (7, 1, 1)]
 )
-def test_transposed_convolution_matches_dense_conv_transpose3d(device, kernel_size, stride, tensor_stride):
+def test_transposed_convolution_matches_dense_conv_transpose3d(device, kernel_size, stride, tensor_stride, gemm_path):
     fine = random_sites(tensor_stride, device)
     target = SparseTensor(fine, torch.zeros(len(fine), 1, device=device), stride=tensor_stride)
     coarse_stride = tensor_stride * stride
@@ -146,6 +158,20 @@ def test_transposed_convolution_reuses_the_encoder_kernel_map():
     maps_after_encoder = len(skip.cache)
     SparseConv3d(4, 2, 3, stride=2, transposed=True)(down, target=skip)
     assert len(skip.cache) == maps_after_encoder
+
+
+@pytest.mark.parametrize("onto_itself", [True, False])
+def test_neighbour_table_lists_every_pair_once(onto_itself):
+    coords = random_sites(1, "cpu")
+    out = coords if onto_itself else torch.cat([coords[:, :1], coords[:, 1:] // 2 * 2], 1).unique(dim=0)
+    built = kernel_map_module.build_kernel_map(coords, out, 3, 1)
+    for kernel_map in (built, built.transposed()):
+        table = kernel_map.neighbour_table
+        assert table.shape == (kernel_map.num_out, 27)
+        assert int((table < kernel_map.num_in).sum()) == kernel_map.num_pairs
+        for k, (rows_in, rows_out) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
+            assert torch.equal(table[rows_out, k].long(), rows_in)
+    assert built.transposed() is built.transposed()
 
 
 @pytest.mark.parametrize("onto_itself", [True, False])

@@ -1,4 +1,4 @@
-"""Sparse 3-D convolution (MinkowskiEngine-compatible) by gather -> GEMM -> scatter-add per kernel offset.
+"""Sparse 3-D convolution (MinkowskiEngine-compatible): gather -> GEMM -> scatter-add per kernel offset, or one implicit GEMM.
 
 Semantics, as confirmed in MinkowskiEngine's source (NVIDIA/MinkowskiEngine ``src/kernel_region.hpp``,
 ``src/coordinate_map.hpp``, ``src/coordinate_map_cpu.hpp``, ``src/coordinate_map_manager.cpp``):
@@ -25,11 +25,18 @@ Semantics, as confirmed in MinkowskiEngine's source (NVIDIA/MinkowskiEngine ``sr
 The work and the memory scale with the number of kernel-map pairs, never with a dense grid. Gradients
 for features and weights come from a custom autograd function that recomputes the gathers instead of
 storing them.
+
+Two evaluations of the same sum, chosen per map and channel count by :func:`uses_implicit_gemm`:
+per kernel offset ``index_select -> mm -> index_add_`` (:func:`gather_gemm_scatter`), or an implicit
+GEMM (:func:`implicit_gemm`) that gathers each output's ``K`` neighbours (a shadow zero row where there
+is none) into ``[rows, K * C_in]`` and multiplies once by the weight reshaped ``[K * C_in, C_out]``,
+in blocks of ``IMPLICIT_GEMM_ROWS`` output rows so the gathered block stays in cache.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -39,6 +46,9 @@ from torch.autograd.function import once_differentiable
 from dbenet_core.sparse.errors import SparseTensorError
 from dbenet_core.sparse.kernel_map import KernelMap
 from dbenet_core.sparse.tensor import SparseTensor
+
+IMPLICIT_GEMM_CHANNELS = 64
+IMPLICIT_GEMM_ROWS = 1024
 
 
 def _listed_offsets(kernel_map: KernelMap) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
@@ -50,8 +60,31 @@ def _listed_offsets(kernel_map: KernelMap) -> list[tuple[int, torch.Tensor, torc
     ]
 
 
-def gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+def uses_implicit_gemm(kernel_map: KernelMap, in_channels: int) -> bool:
+    """True when the implicit GEMM is expected to beat one GEMM per offset for ``in_channels`` inputs.
+
+    Cost model (measured per layer with bench/sparse_conv.py, 1 and 2 threads): a per-offset GEMM
+    ``[pairs_k, C_in] @ [C_in, C_out]`` runs at roughly ``C_in / IMPLICIT_GEMM_CHANNELS`` of the
+    GEMM peak below 64 input channels (too little work per loaded row) and pays a gather and a
+    scatter-add per offset; the implicit GEMM runs near the peak but also multiplies the empty
+    slots, ``1 / density`` times the pairs' work. So it is chosen when
+    ``C_in < IMPLICIT_GEMM_CHANNELS * density`` (FCGF: conv1 ``C_in = 1`` with kernel 5, the
+    stride-1 32-channel blocks; never the transposed maps, density ~0.1) and the kernel has more
+    than one offset. The map size is no criterion: even at FCGF's 412 stride-8 sites, three small
+    operators per offset cost less than the implicit GEMM's empty slots at 256 channels.
+    """
+    return kernel_map.kernel_volume > 1 and in_channels < IMPLICIT_GEMM_CHANNELS * kernel_map.density
+
+
+def convolve(feats: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     """``out[o] = sum over pairs (i, o, k) of feats[i] @ weight[k]``: [num_out, C_out] from [num_in, C_in]."""
+    if uses_implicit_gemm(kernel_map, feats.shape[1]):
+        return implicit_gemm(feats, weight, kernel_map)
+    return gather_gemm_scatter(feats, weight, kernel_map)
+
+
+def gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """:func:`convolve` as ``index_select -> mm -> index_add_`` per kernel offset."""
     identity = kernel_map.identity_offset
     if identity is None:
         out = feats.new_zeros(kernel_map.num_out, weight.shape[2])
@@ -62,10 +95,33 @@ def gather_gemm_scatter(feats: torch.Tensor, weight: torch.Tensor, kernel_map: K
     return out
 
 
+def _neighbour_blocks(feats: torch.Tensor, kernel_map: KernelMap) -> Iterator[tuple[slice, torch.Tensor]]:
+    """``(output row slice, gathered [rows, K * C_in])`` per block of ``IMPLICIT_GEMM_ROWS`` output rows."""
+    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])
+    table = kernel_map.neighbour_table
+    for start in range(0, kernel_map.num_out, IMPLICIT_GEMM_ROWS):
+        block = table[start : start + IMPLICIT_GEMM_ROWS]
+        yield slice(start, start + len(block)), padded.index_select(0, block.reshape(-1)).view(len(block), -1)
+
+
+def implicit_gemm(feats: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """:func:`convolve` as one GEMM of the gathered neighbours [rows, K * C_in] @ weight [K * C_in, C_out]."""
+    flat_weight = weight.reshape(-1, weight.shape[2])
+    out = feats.new_empty(kernel_map.num_out, weight.shape[2])
+    for rows, gathered in _neighbour_blocks(feats, kernel_map):
+        torch.mm(gathered, flat_weight, out=out[rows])
+    return out
+
+
 def kernel_weight_gradient(
     feats: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap, kernel_volume: int
 ) -> torch.Tensor:
-    """Gradient [K, C_in, C_out] of ``sum(grad_out * gather_gemm_scatter(feats, W, kernel_map))`` wrt ``W``."""
+    """Gradient [K, C_in, C_out] of ``sum(grad_out * convolve(feats, W, kernel_map))`` wrt ``W``."""
+    if uses_implicit_gemm(kernel_map, feats.shape[1]):
+        grad_weight = feats.new_zeros(kernel_volume * feats.shape[1], grad_out.shape[1])
+        for rows, gathered in _neighbour_blocks(feats, kernel_map):
+            grad_weight.addmm_(gathered.t(), grad_out[rows])
+        return grad_weight.view(kernel_volume, feats.shape[1], grad_out.shape[1])
     grad_weight = feats.new_zeros(kernel_volume, feats.shape[1], grad_out.shape[1])
     identity = kernel_map.identity_offset
     if identity is not None:
@@ -76,13 +132,13 @@ def kernel_weight_gradient(
 
 
 class _SparseConvolution(torch.autograd.Function):
-    """Autograd of :func:`gather_gemm_scatter`; the backward pass of features is the transposed map."""
+    """Autograd of :func:`convolve`; the backward pass of features is the transposed map."""
 
     @staticmethod
     def forward(ctx: Any, feats: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
         ctx.save_for_backward(feats, weight)
         ctx.kernel_map = kernel_map
-        return gather_gemm_scatter(feats, weight, kernel_map)
+        return convolve(feats, weight, kernel_map)
 
     @staticmethod
     @once_differentiable
@@ -92,7 +148,7 @@ class _SparseConvolution(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         grad_feats = grad_weight = None
         if ctx.needs_input_grad[0]:
-            grad_feats = gather_gemm_scatter(grad_out, weight.transpose(1, 2), kernel_map.transposed())
+            grad_feats = convolve(grad_out, weight.transpose(1, 2), kernel_map.transposed())
         if ctx.needs_input_grad[1]:
             grad_weight = kernel_weight_gradient(feats, grad_out, kernel_map, weight.shape[0])
         return grad_feats, grad_weight, None
@@ -200,10 +256,18 @@ class SparseConv3d(nn.Module):
             raise SparseTensorError(f"target on {target.device} but input on {x.device}")
         return target.coords, out_stride
 
+    def _pointwise(self, feats: torch.Tensor) -> torch.Tensor:
+        """A kernel-size-1 convolution onto the input's own sites: one (biased) GEMM, no kernel map."""
+        if self.bias is None:
+            return torch.mm(feats, self.weight[0])
+        return torch.addmm(self.bias, feats, self.weight[0])
+
     def forward(self, x: SparseTensor, target: SparseTensor | None = None) -> SparseTensor:
         """Convolve ``x``; output on ``target``'s sites when given (required for strided transposed)."""
         self._check_input(x)
         out_coords, out_stride = self._output_sites(x, target)
+        if self.kernel_size == 1 and out_coords is x.coords:
+            return SparseTensor.derived(out_coords, self._pointwise(x.feats), out_stride, x.cache)
         if self.transposed:
             kernel_map = x.cache.kernel_map(out_coords, x.coords, self.kernel_size, out_stride).transposed()
         else:

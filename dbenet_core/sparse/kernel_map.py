@@ -34,13 +34,15 @@ only half of its offsets are searched, and its centre offset is the identity.
 
 Maps are cached per forward pass in a :class:`KernelMapCache`, keyed by the identity of the
 coordinate tensors, so every layer on the same sites, and the transposed convolution that undoes
-a strided one, reuses the same map.
+a strided one, reuses the same map. What a map derives for the convolution (its transpose, its
+dense neighbour table) is computed once per map and kept on it.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import Tensor
@@ -130,7 +132,8 @@ class KernelMap:
     """Per kernel offset ``k``: rows ``in_rows[k]`` of the input feed rows ``out_rows[k]`` of the output.
 
     ``identity_offset`` names the offset (if any) whose pairs are every row onto itself in order,
-    so the convolution can skip its gather and scatter.
+    so the convolution can skip its gather and scatter. Within one offset both the input and the
+    output rows are distinct (a site has at most one neighbour at a given offset).
     """
 
     in_rows: tuple[Tensor, ...]
@@ -139,14 +142,41 @@ class KernelMap:
     num_out: int
     identity_offset: int | None = None
 
-    @property
+    @cached_property
     def num_pairs(self) -> int:
         """Number of (input, output, offset) pairs: the convolution does ``2 * pairs * Cin * Cout`` FLOP."""
         return sum(len(rows) for rows in self.in_rows)
 
-    def transposed(self) -> KernelMap:
-        """The same pairs with input and output swapped (the map of the adjoint convolution)."""
+    @property
+    def kernel_volume(self) -> int:
+        """Number of kernel offsets ``K``."""
+        return len(self.in_rows)
+
+    @property
+    def density(self) -> float:
+        """Fraction of the ``num_out * K`` (output, offset) slots that hold a pair."""
+        return self.num_pairs / max(self.num_out * self.kernel_volume, 1)
+
+    @cached_property
+    def neighbour_table(self) -> Tensor:
+        """Index table ``[num_out, K]``: the input row feeding output ``o`` through offset ``k``, ``num_in`` where none.
+
+        ``num_in`` addresses a shadow zero row appended to the input features (implicit GEMM). int32
+        (half the memory of int64) unless the rows do not fit.
+        """
+        dtype = torch.int32 if self.num_in < torch.iinfo(torch.int32).max else torch.long
+        table = torch.full((self.num_out, self.kernel_volume), self.num_in, dtype=dtype, device=self.in_rows[0].device)
+        for k, (rows_in, rows_out) in enumerate(zip(self.in_rows, self.out_rows)):
+            table[:, k].index_put_((rows_out,), rows_in.to(dtype))
+        return table
+
+    @cached_property
+    def _transpose(self) -> KernelMap:
         return KernelMap(self.out_rows, self.in_rows, self.num_out, self.num_in, self.identity_offset)
+
+    def transposed(self) -> KernelMap:
+        """The same pairs with input and output swapped (the map of the adjoint convolution); built once."""
+        return self._transpose
 
 
 def _lookup(in_keys: Tensor, queries: Tensor, cells: int) -> Tensor:

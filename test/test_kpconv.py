@@ -16,7 +16,10 @@ from dbenet_core.kpconv import (
     optimize_kernel_points,
     radius_neighbors,
 )
-from dbenet_core.kpconv.blocks import KPConv, Neighborhood, ResnetBottleneckBlock
+from dbenet_core.kpconv import blocks
+from dbenet_core.kpconv.blocks import KPConv, Neighborhood, ResnetBottleneckBlock, max_pool
+from dbenet_core.kpconv.neighbors import SupportTree
+from dbenet_core.kpconv.subsampling import cell_ranks
 from dbenet_core.model.config import INDOOR_NEIGHBOR_LIMITS, OUTDOOR_NEIGHBOR_LIMITS
 
 
@@ -47,6 +50,17 @@ def test_grid_subsample_returns_one_barycentre_per_cell():
     for barycentre in result:
         key = tuple(np.floor(barycentre / cell).astype(int))
         np.testing.assert_allclose(barycentre, expected[key], atol=1e-12)
+
+
+@pytest.mark.parametrize("span", [50, 2**40, 2**62])
+def test_cell_ranks_match_the_lexicographic_row_sort(span):
+    rng = np.random.default_rng(8)
+    cells = rng.integers(-span, span, size=(2000, 3))
+    cells[1000:] = cells[:1000]
+    expected = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inverse, counts = cell_ranks(cells)
+    np.testing.assert_array_equal(inverse, expected[1].reshape(-1))
+    np.testing.assert_array_equal(counts, expected[2])
 
 
 def test_grid_subsample_is_anchored_at_the_origin():
@@ -83,6 +97,14 @@ def test_radius_neighbors_are_the_nearest_within_radius_padded_with_shadows():
         inside = inside[distances[inside] <= radius]
         np.testing.assert_array_equal(row[: len(inside)], inside)
         np.testing.assert_array_equal(row[len(inside) :], len(supports))
+
+
+def test_one_support_tree_answers_several_query_sets():
+    rng = np.random.default_rng(9)
+    supports = rng.uniform(0.0, 1.0, size=(300, 3))
+    tree = SupportTree(supports)
+    for queries in (supports, rng.uniform(0.0, 1.0, size=(50, 3))):
+        np.testing.assert_array_equal(tree.radius_neighbors(queries, 0.15, 7), radius_neighbors(queries, supports, 0.15, 7))
 
 
 def test_calibrated_limits_are_the_80th_percentile_of_neighbourhood_sizes():
@@ -162,3 +184,57 @@ def test_strided_bottleneck_block_outputs_on_the_coarser_layer():
     out = block(Neighborhood(coarse, fine, torch.from_numpy(pyramid.pools[0])), torch.randn(len(fine), 8))
     assert out.shape == (len(coarse), 16)
     assert torch.isfinite(out).all()
+
+
+def small_hood(rng, num_supports=60, num_queries=20, radius=0.125, limit=10):
+    supports = torch.tensor(rng.uniform(0.0, 0.3, size=(num_supports, 3)))
+    queries = torch.tensor(rng.uniform(0.0, 0.3, size=(num_queries, 3)))
+    neighbors = torch.from_numpy(radius_neighbors(queries.numpy(), supports.numpy(), radius, limit))
+    return Neighborhood(queries, supports, neighbors)
+
+
+def test_influence_matches_its_definition_in_chunks(monkeypatch):
+    monkeypatch.setattr(blocks, "CHUNK_BYTES", 1)
+    hood = small_hood(np.random.default_rng(10))
+    kernel = torch.from_numpy(kernel_points(0.125)).double()
+    influence = hood.influence(kernel, 0.125, 0.1)
+    padded = torch.cat([hood.supports, torch.full((1, 3), blocks.SHADOW_COORDINATE, dtype=torch.float64)])
+    offsets = padded[hood.neighbors] - hood.queries[:, None, :]
+    expected = (1.0 - torch.linalg.norm(offsets[:, None, :, :] - kernel[None, :, None, :], dim=-1) / 0.1).clamp(min=0.0)
+    assert influence.shape == (20, 15, 10)
+    torch.testing.assert_close(influence, expected, atol=1e-12, rtol=0.0)
+    shadows = hood.neighbors == 60
+    assert shadows.any() and (influence.transpose(1, 2)[shadows] == 0).all()
+
+
+def test_kpconv_does_not_depend_on_the_chunk_size(monkeypatch):
+    rng = np.random.default_rng(11)
+    conv = KPConv(4, 3, radius=0.125, kp_extent=0.1).double()
+    features = torch.tensor(rng.normal(size=(60, 4)))
+    whole = conv(small_hood(np.random.default_rng(12)), features)
+    monkeypatch.setattr(blocks, "CHUNK_BYTES", 1)
+    torch.testing.assert_close(conv(small_hood(np.random.default_rng(12)), features), whole, atol=1e-12, rtol=0.0)
+
+
+def test_chunked_kpconv_gradients_are_correct(monkeypatch):
+    monkeypatch.setattr(blocks, "CHUNK_BYTES", 1)
+    hood = small_hood(np.random.default_rng(13), num_supports=30, num_queries=6, limit=6)
+    conv = KPConv(3, 2, radius=0.125, kp_extent=0.1).double()
+    features = torch.randn(30, 3, dtype=torch.float64, requires_grad=True)
+    weight = conv.weight.detach().clone().requires_grad_(True)
+
+    def run(features, weight):
+        return torch.func.functional_call(conv, {"weight": weight}, (hood, features))
+
+    assert torch.autograd.gradcheck(run, (features, weight))
+
+
+def test_max_pool_is_the_max_over_neighbours_with_zero_shadows(monkeypatch):
+    monkeypatch.setattr(blocks, "CHUNK_BYTES", 1)
+    features = torch.randn(40, 5) - 1.0
+    neighbors = torch.tensor([[0, 1, 2], [3, 40, 40], [40, 40, 40], [39, 38, 37]])
+    expected = torch.stack(
+        [features[[0, 1, 2]].amax(0), features[3].clamp(min=0.0), torch.zeros(5), features[[37, 38, 39]].amax(0)]
+    )
+    torch.testing.assert_close(max_pool(features, neighbors), expected, atol=0.0, rtol=0.0)
+    assert max_pool(features, neighbors[:0]).shape == (0, 5)

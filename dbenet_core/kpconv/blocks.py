@@ -11,12 +11,32 @@ from dbenet_core.kpconv.kernel_points import kernel_points
 
 SHADOW_COORDINATE = 1e6
 LEAKY_SLOPE = 0.1
+# Bytes of per-chunk temporaries (gathered neighbour features, influences) per intra-op thread:
+# small enough to stay in cache and to be reused by the allocator instead of freshly mapped pages.
+CHUNK_BYTES = 1 << 20
 
 
-def gather_with_shadow(features: Tensor, indices: Tensor) -> Tensor:
-    """Rows ``features[indices]`` [Q, k, C], the shadow index (``len(features)``) reading zeros."""
-    padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
-    return padded[indices]
+def pad_with_shadow(features: Tensor, value: float = 0.0) -> Tensor:
+    """``features`` [S, C] with one more row of ``value`` [S + 1, C], read by the shadow index S."""
+    return torch.cat([features, features.new_full((1, features.shape[1]), value)])
+
+
+def query_chunks(num_queries: int, row_bytes: int) -> list[slice]:
+    """Consecutive query slices covering ``num_queries`` rows of ``row_bytes`` each, about
+    CHUNK_BYTES per intra-op thread in a slice (one empty slice when there are no queries)."""
+    size = max(1, CHUNK_BYTES * torch.get_num_threads() // max(1, row_bytes))
+    return [slice(start, start + size) for start in range(0, max(num_queries, 1), size)]
+
+
+def max_pool(features: Tensor, neighbors: Tensor) -> Tensor:
+    """Per query the channel-wise max [Q, C] of ``features`` [S, C] over its neighbours [Q, k],
+    the shadow index S reading zeros; neighbour rows are gathered chunk by chunk of queries."""
+    padded = pad_with_shadow(features)
+    k, width = neighbors.shape[1], features.shape[1]
+    chunks = query_chunks(len(neighbors), features.element_size() * k * width)
+    return torch.cat(
+        [padded.index_select(0, neighbors[rows].reshape(-1)).view(-1, k, width).amax(dim=1) for rows in chunks]
+    )
 
 
 class Neighborhood:
@@ -30,15 +50,30 @@ class Neighborhood:
         self._influences: dict[tuple[float, float], Tensor] = {}
 
     def influence(self, kernel: Tensor, radius: float, kp_extent: float) -> Tensor:
-        """max(0, 1 - |x_j - q - k_i| / kp_extent) as [Q, K, k] for ``kernel`` [K, 3] of that radius."""
+        """max(0, 1 - |x_j - q - k_i| / kp_extent) as [Q, K, k] for ``kernel`` [K, 3] of that radius
+        (zero for shadow neighbours; a transposed view of a contiguous [Q, k, K] tensor).
+
+        A constant of the geometry (no gradient), computed chunk by chunk of queries with
+        |x_j - q - k_i|^2 = |x_j - q|^2 - 2 (x_j - q) . k_i + |k_i|^2.
+        """
         key = (radius, kp_extent)
         if key not in self._influences:
-            padded = torch.cat([self.supports, self.supports.new_full((1, 3), SHADOW_COORDINATE)])
-            offsets = padded[self.neighbors] - self.queries[:, None, :]
-            squared = offsets.square().sum(-1, keepdim=True) - 2.0 * offsets @ kernel.T + kernel.square().sum(-1)
-            distances = squared.clamp(min=0.0).sqrt()
-            self._influences[key] = torch.clamp(1.0 - distances / kp_extent, min=0.0).transpose(1, 2)
+            with torch.no_grad():
+                self._influences[key] = self._compute_influence(kernel, kp_extent).transpose(1, 2)
         return self._influences[key]
+
+    def _compute_influence(self, kernel: Tensor, kp_extent: float) -> Tensor:
+        padded = pad_with_shadow(self.supports, SHADOW_COORDINATE)
+        num_queries, k = self.neighbors.shape
+        result = self.queries.new_empty((num_queries, k, len(kernel)))
+        doubled, kernel_norms = (-2.0 * kernel).T, kernel.square().sum(-1)
+        for rows in query_chunks(num_queries, result.element_size() * k * (len(kernel) + 3)):
+            gathered = padded.index_select(0, self.neighbors[rows].reshape(-1)).view(-1, k, 3)
+            offsets = gathered - self.queries[rows, None, :]
+            squared = torch.matmul(offsets, doubled, out=result[rows])
+            squared.add_(offsets.square().sum(-1, keepdim=True)).add_(kernel_norms).clamp_(min=0.0).sqrt_()
+            squared.div_(-kp_extent).add_(1.0).clamp_(min=0.0)
+        return result
 
 
 class KPConv(nn.Module):
@@ -61,11 +96,21 @@ class KPConv(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
 
     def forward(self, hood: Neighborhood, features: Tensor) -> Tensor:
-        """Features [Q, out] at ``hood.queries`` from ``features`` [S, in] at ``hood.supports``."""
+        """Features [Q, out] at ``hood.queries`` from ``features`` [S, in] at ``hood.supports``.
+
+        Chunk by chunk of queries: gather the neighbours' features [n, k, in], weight them by the
+        influences (bmm to [n, K, in]), contract kernel points and channels with ``weight``.
+        """
         influence = hood.influence(self.kernel_points, self.radius, self.kp_extent)
-        weighted = torch.bmm(influence, gather_with_shadow(features, hood.neighbors))
-        out = weighted.reshape(len(hood.queries), -1) @ self.weight.reshape(-1, self.weight.shape[-1])
-        return out / hood.counts
+        padded = pad_with_shadow(features)
+        k, width = hood.neighbors.shape[1], features.shape[1]
+        weight = self.weight.reshape(-1, self.weight.shape[-1])
+        chunks = query_chunks(len(hood.queries), features.element_size() * k * (width + len(self.kernel_points)))
+        outs = []
+        for rows in chunks:
+            neighbours = padded.index_select(0, hood.neighbors[rows].reshape(-1)).view(-1, k, width)
+            outs.append(torch.bmm(influence[rows], neighbours).flatten(1) @ weight)
+        return torch.cat(outs) / hood.counts
 
 
 class UnaryBlock(nn.Module):
@@ -117,5 +162,5 @@ class ResnetBottleneckBlock(nn.Module):
 
     def forward(self, hood: Neighborhood, features: Tensor) -> Tensor:
         out = self.unary2(self.kpconv(hood, self.unary1(features)))
-        shortcut = gather_with_shadow(features, hood.neighbors).amax(dim=1) if self.strided else features
+        shortcut = max_pool(features, hood.neighbors) if self.strided else features
         return nn.functional.leaky_relu(out + self.unary_shortcut(shortcut), LEAKY_SLOPE)

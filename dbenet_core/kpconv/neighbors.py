@@ -13,21 +13,34 @@ from dbenet_core.kpconv.subsampling import check_points, grid_subsample
 CALIBRATION_PERCENTILE = 80.0
 
 
+class SupportTree:
+    """A k-d tree over supports [S, 3] (metres) answering radius-neighbour queries, so that one
+    tree serves every query set searched against the same supports."""
+
+    def __init__(self, supports: np.ndarray) -> None:
+        self.supports = check_points(supports, "supports")
+        self.tree = cKDTree(self.supports) if len(self.supports) else None
+
+    def radius_neighbors(self, queries: np.ndarray, radius: float, limit: int) -> np.ndarray:
+        """As :func:`radius_neighbors` against this tree's supports."""
+        queries = check_points(queries, "queries")
+        if not radius > 0:
+            raise KPConvError(f"neighbour radius must be positive, got {radius}")
+        if limit < 1:
+            raise KPConvError(f"neighbour limit must be at least 1, got {limit}")
+        if len(queries) == 0 or self.tree is None:
+            return np.full((len(queries), limit), len(self.supports), dtype=np.int64)
+        _, indices = self.tree.query(queries, k=limit, distance_upper_bound=radius, workers=-1)
+        return np.asarray(indices, dtype=np.int64).reshape(len(queries), limit)
+
+
 def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float, limit: int) -> np.ndarray:
     """Indices [Q, limit] (int64) of the ``limit`` nearest supports within ``radius`` metres of each query.
 
     Rows are sorted by distance; missing neighbours are the shadow index ``len(supports)``.
     """
     queries = check_points(queries, "queries")
-    supports = check_points(supports, "supports")
-    if not radius > 0:
-        raise KPConvError(f"neighbour radius must be positive, got {radius}")
-    if limit < 1:
-        raise KPConvError(f"neighbour limit must be at least 1, got {limit}")
-    if len(queries) == 0 or len(supports) == 0:
-        return np.full((len(queries), limit), len(supports), dtype=np.int64)
-    _, indices = cKDTree(supports).query(queries, k=limit, distance_upper_bound=radius, workers=-1)
-    return np.asarray(indices, dtype=np.int64).reshape(len(queries), limit)
+    return SupportTree(supports).radius_neighbors(queries, radius, limit)
 
 
 def neighborhood_sizes(points: np.ndarray, radius: float) -> np.ndarray:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbenet_core.kpconv.errors import KPConvError
-from dbenet_core.kpconv.neighbors import radius_neighbors
+from dbenet_core.kpconv.neighbors import SupportTree
 from dbenet_core.kpconv.subsampling import grid_subsample
 
 
@@ -34,13 +34,22 @@ class KPConvPyramid:
 
 
 def _stack_indices(per_cloud: list[np.ndarray], support_lengths: np.ndarray) -> np.ndarray:
-    """Stack per-cloud neighbour indices, offsetting real indices and mapping shadows to the total."""
-    offsets = np.concatenate([[0], np.cumsum(support_lengths)[:-1]])
-    total = int(support_lengths.sum())
-    stacked = []
-    for indices, offset, length in zip(per_cloud, offsets, support_lengths):
-        stacked.append(np.where(indices >= length, total, indices + offset))
-    return np.concatenate(stacked).astype(np.int64)
+    """Stack per-cloud neighbour indices (modified in place), offsetting real indices and mapping
+    shadows to the total."""
+    total, offset = int(support_lengths.sum()), 0
+    for indices, length in zip(per_cloud, support_lengths):
+        shadows = indices >= length
+        indices += offset
+        indices[shadows] = total
+        offset += int(length)
+    return per_cloud[0] if len(per_cloud) == 1 else np.concatenate(per_cloud)
+
+
+def _search(
+    trees: list[SupportTree], queries: list[np.ndarray], radius: float, limit: int, support_lengths: np.ndarray
+) -> np.ndarray:
+    """Stacked neighbour indices of each cloud's queries among that cloud's tree of supports."""
+    return _stack_indices([t.radius_neighbors(q, radius, limit) for t, q in zip(trees, queries)], support_lengths)
 
 
 def build_pyramid(
@@ -53,7 +62,8 @@ def build_pyramid(
 
     Layer 0 is the cloud subsampled at ``first_subsampling_dl`` metres; layer l at dl_0 * 2**l;
     neighbourhood radius r_l = ``radius_factor`` * dl_l; at most ``neighbor_limits[l]`` neighbours
-    (the nearest ones) per point.
+    (the nearest ones) per point. One k-d tree per cloud and layer serves both the layer's own
+    neighbours and the pools of the next layer.
     """
     if not clouds:
         raise KPConvError("build_pyramid needs at least one cloud")
@@ -74,12 +84,9 @@ def build_pyramid(
     for layer in range(num_layers):
         radius = radius_factor * first_subsampling_dl * 2**layer
         limit = int(neighbor_limits[layer])
-        neighbors.append(
-            _stack_indices([radius_neighbors(c[layer], c[layer], radius, limit) for c in layers], lengths[layer])
-        )
+        trees = [SupportTree(c[layer]) for c in layers]
+        neighbors.append(_search(trees, [c[layer] for c in layers], radius, limit, lengths[layer]))
         if layer + 1 < num_layers:
-            pools.append(
-                _stack_indices([radius_neighbors(c[layer + 1], c[layer], radius, limit) for c in layers], lengths[layer])
-            )
+            pools.append(_search(trees, [c[layer + 1] for c in layers], radius, limit, lengths[layer]))
     points = [np.concatenate([c[layer] for c in layers]) for layer in range(num_layers)]
     return KPConvPyramid(points=points, lengths=lengths, neighbors=neighbors, pools=pools)

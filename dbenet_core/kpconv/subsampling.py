@@ -20,6 +20,25 @@ def check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
     return array
 
 
+def cell_ranks(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rank [N] of each integer cell [N, 3] among the distinct cells in lexicographic (x, y, z)
+    order, and the number of points [M] of each distinct cell (int64).
+
+    Equivalent to ``np.unique(cells, axis=0, return_inverse=True, return_counts=True)[1:]`` but
+    sorts one int64 key per point (the cell's row-major index in the cells' bounding box), which
+    has the same order; falls back to the row sort when the box has more than 2**63 cells.
+    """
+    low, high = cells.min(axis=0), cells.max(axis=0)
+    extent = [int(h) - int(l) + 1 for l, h in zip(low, high)]
+    if extent[0] * extent[1] * extent[2] < 2**63:
+        shifted = cells - low
+        key = (shifted[:, 0] * extent[1] + shifted[:, 1]) * extent[2] + shifted[:, 2]
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    return inverse.reshape(-1), counts
+
+
 def grid_subsample(points: np.ndarray, cell_size: float) -> np.ndarray:
     """Barycentres [M, 3] (float64, metres) of the points in each cell floor(p / cell_size).
 
@@ -32,8 +51,6 @@ def grid_subsample(points: np.ndarray, cell_size: float) -> np.ndarray:
         raise KPConvError(f"cell_size must be positive, got {cell_size}")
     if len(points) == 0:
         return np.zeros((0, 3))
-    cells = np.floor(points / cell_size).astype(np.int64)
-    _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
+    inverse, counts = cell_ranks(np.floor(points / cell_size).astype(np.int64))
     sums = np.stack([np.bincount(inverse, weights=points[:, axis], minlength=len(counts)) for axis in range(3)], axis=1)
     return sums / counts[:, None]

@@ -170,10 +170,16 @@ class RegistrationConfig:
 
 
 def indoor() -> RegistrationConfig:
-    """Preset for 3DMatch-like indoor fragments (voxel 0.025 m)."""
+    """Preset for 3DMatch-like indoor fragments (voxel 0.025 m).
+
+    10000 keypoints per fragment: with the shipped indoor model (inlier ratios below 1 %), 5000
+    lowered the successes over seeds 0-9 on the two shared 3DMatch pairs from 9 / 20 (every
+    keypoint) to 6 / 20; 10000 kept 9 / 20 at a quarter of the all-keypoint matching cost.
+    """
     return RegistrationConfig(
         voxel=VoxelConfig(voxel_size=0.025),
         descriptor=DescriptorConfig(model="indoor"),
+        match=MatchConfig(num_keypoints=10_000),
         ransac=RansacConfig(distance_factor=1.5, ransac_n=3),
     )
 

@@ -8,6 +8,9 @@ dbenet_register:
   ros__parameters:
     mode: sequential
     preset: outdoor
+    # One torch thread: robust when other processes share the cores (on 2 cores, 2 threads were
+    # 2.7x slower than 1 with one core busy, 1.6x faster when idle; docs/benchmarks/threads.md).
+    threads: 1
     # Jump gates for a vehicle scanned at 10 Hz: the deviation from the constant-velocity prior.
     max_translation: 5.0
     max_rotation_deg: 20.0

@@ -39,11 +39,19 @@ class DescriptorConfig:
 
     ``model`` is a shipped model name (``indoor``, ``outdoor``) or a checkpoint path; it is used by
     the ``dbenet`` descriptor only. FPFH radii are multiples of the voxel size.
+
+    ``threads``: torch intra-op threads for the network (process-wide, set before each forward
+    when it differs); None leaves torch's setting (one per core). On 2 cores, describing a KITTI
+    scan took 0.60 s with 2 threads and 0.93 s with 1 on an idle machine, but 2.45 s with 2 and
+    0.92 s with 1 while another process kept one core busy: OpenMP threads that have to share a
+    core wait for each other (``bench/threads.py``, docs/benchmarks/threads.md). Where other processes share the cores,
+    as on a robot's computer, 1 is the robust choice.
     """
 
     name: DescriptorName = "dbenet"
     model: str = "indoor"
     device: str = "cpu"
+    threads: int | None = None
     fpfh_normal_radius_factor: float = 2.0
     fpfh_feature_radius_factor: float = 5.0
     fpfh_max_nn_normal: int = 30

@@ -72,11 +72,13 @@ def write_drive_bag(drive: Any, out_dir: Path) -> tuple[Path, np.ndarray, np.nda
 
 
 def start_register_node(descriptor: str, environment: dict[str, str], log_path: Path) -> subprocess.Popen:
-    """register_node in its own process, reading /kitti/velo/pointcloud, output to ``log_path``."""
+    """register_node in its own process, reading /kitti/velo/pointcloud, output to ``log_path``; one
+    torch thread, as in config/register_node.yaml (the player and the recorder share the cores)."""
     from msg_tools.kitti2bag import POINTCLOUD_TOPIC
 
     command = [sys.executable, "-m", "dbenet_ros.register_node", "--ros-args", "-p", "preset:=outdoor",
-               "-p", f"descriptor:={descriptor}", "-p", "use_sim_time:=true", "-r", f"points:={POINTCLOUD_TOPIC}"]
+               "-p", f"descriptor:={descriptor}", "-p", "threads:=1", "-p", "use_sim_time:=true",
+               "-r", f"points:={POINTCLOUD_TOPIC}"]
     log = log_path.open("w")
     return subprocess.Popen(command, cwd=REPO, env=environment, stdout=log, stderr=subprocess.STDOUT, text=True)
 

@@ -31,6 +31,7 @@ from dbenet_core.geometry import (
 )
 from dbenet_core.io import PointCloudIOError, read_points, read_transform, write_points
 from dbenet_core import matching
+from dbenet_core.features import DescriptorError
 from dbenet_core.matching import correspondences, match_features
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.registration import Odometry, RegistrationError, compute_features, register
@@ -365,6 +366,17 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
     np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-6)
     assert np.linalg.det(rotation) == pytest.approx(1.0) and np.array_equal(result.transformation[3], [0, 0, 0, 1])
     assert {"features_source", "features_target", "matching", "total"} <= set(result.timings)
+
+    threads = torch.get_num_threads()
+    try:
+        single = config.replace(descriptor=dataclasses.replace(config.descriptor, threads=1))
+        torch.set_num_threads(2)
+        np.testing.assert_allclose(compute_features(small, single).descriptors, features.descriptors, atol=1e-5)
+        assert torch.get_num_threads() == 1
+        with pytest.raises(DescriptorError, match="at least 1"):
+            compute_features(small, config.replace(descriptor=dataclasses.replace(config.descriptor, threads=0)))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _rows_within(rows: np.ndarray, array: np.ndarray) -> bool:

@@ -23,6 +23,12 @@ DescriptorName = Literal["dbenet", "fpfh"]
 RefineMethod = Literal["none", "point_to_plane"]
 
 
+def _check_optional_count(name: str, value: Any) -> None:
+    """Raise ``ValueError`` unless ``value`` is None or an int of at least 1."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ValueError(f"{name} must be None or an integer of at least 1, got {value!r}")
+
+
 @dataclass
 class VoxelConfig:
     """Input conditioning: voxel size and range / size limits, all in metres."""
@@ -40,8 +46,10 @@ class DescriptorConfig:
     ``model`` is a shipped model name (``indoor``, ``outdoor``) or a checkpoint path; it is used by
     the ``dbenet`` descriptor only. FPFH radii are multiples of the voxel size.
 
-    ``threads``: torch intra-op threads for the network (process-wide, set before each forward
-    when it differs); None leaves torch's setting (one per core). On 2 cores, describing a KITTI
+    ``threads``: torch intra-op threads for the network and the feature matching, set by
+    :func:`~dbenet_core.registration.compute_features` and :func:`~dbenet_core.registration.register`
+    when it differs; process-wide and sticky: None leaves the current setting (torch's default is
+    one per core). On 2 cores, describing a KITTI
     scan took 0.60 s with 2 threads and 0.93 s with 1 on an idle machine, but 2.45 s with 2 and
     0.92 s with 1 while another process kept one core busy: OpenMP threads that have to share a
     core wait for each other (``bench/threads.py``, docs/benchmarks/threads.md). Where other processes share the cores,
@@ -52,6 +60,9 @@ class DescriptorConfig:
     model: str = "indoor"
     device: str = "cpu"
     threads: int | None = None
+
+    def __post_init__(self) -> None:
+        _check_optional_count("descriptor.threads", self.threads)
     fpfh_normal_radius_factor: float = 2.0
     fpfh_feature_radius_factor: float = 5.0
     fpfh_max_nn_normal: int = 30
@@ -74,6 +85,9 @@ class MatchConfig:
     mutual: bool = True
     num_keypoints: int | None = 5000
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_optional_count("match.num_keypoints", self.num_keypoints)
 
 
 @dataclass

@@ -69,17 +69,15 @@ def dbenet_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.
     except ImportError as error:
         raise DescriptorError(f"descriptor 'dbenet' is unavailable: the network does not import ({error})") from error
     model = cached_model(config.descriptor.model, config.descriptor.device)
-    set_torch_threads(config.descriptor.threads)
     return extract_features(model, np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size)
 
 
 def set_torch_threads(threads: int | None) -> None:
-    """Set torch's intra-op thread count (process-wide) when ``threads`` is given and differs."""
+    """Set torch's intra-op thread count (process-wide) when ``threads`` (>= 1, validated by
+    :class:`~dbenet_core.config.DescriptorConfig`) is given and differs; None leaves it."""
     import torch
 
     if threads is not None and threads != torch.get_num_threads():
-        if threads < 1:
-            raise DescriptorError(f"descriptor threads must be at least 1, got {threads}")
         torch.set_num_threads(threads)
 
 

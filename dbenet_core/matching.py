@@ -5,13 +5,14 @@ Nearest neighbours are exact (Euclidean, brute force) and computed with blocked 
 PyTorch: ``|a - b|^2 = |a|^2 - 2 a.b + |b|^2``, one block of query rows at a time, so the distance
 matrix never exists whole and both directions of the mutual test come out of the same products.
 A k-d tree is no help here: in 32 or 33 dimensions it degenerates towards brute force with a much
-worse constant (scipy's cKDTree took 5.5 to 12 s for 20k x 20k 32-d descriptors on 2 cores, the
+worse constant (scipy's cKDTree took 5.7 to 11.7 s for 20k x 20k 32-d descriptors on 2 cores, the
 blocked products about 1 s; ``bench/matching.py`` measures both).
 
 Precision: the expansion loses ``|a|^2 * 2^-24`` of float32 to cancellation, harmless for unit-norm
 descriptors (the network's: disagreements with a k-d tree only on ties within 1e-5) but not for
-FPFH histograms (norms near 100, near-duplicate descriptors 0.01 apart: 3.5 % of KITTI matches
-changed). Descriptors longer than :data:`FLOAT32_MAX_NORM` are therefore matched in float64.
+FPFH histograms (norms of 100 to 350, near-duplicate descriptors 0.01 apart: 3.5 % of KITTI
+matches changed). Descriptors longer than :data:`FLOAT32_MAX_NORM`, or given in float64, are
+therefore matched in float64.
 """
 
 from __future__ import annotations
@@ -31,13 +32,23 @@ FLOAT32_MAX_NORM = 2.0
 
 
 def _as_tensors(queries: np.ndarray, database: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """Both descriptor sets as tensors of one dtype: float32 when every norm is at most
-    :data:`FLOAT32_MAX_NORM`, else float64."""
-    query, base = (torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32)) for d in (queries, database))
-    longest = max(float(torch.linalg.vector_norm(d, dim=1).max()) for d in (query, base))
+    """Both descriptor sets as tensors of one dtype: float32 when both are float32 (or narrower)
+    and every norm is at most :data:`FLOAT32_MAX_NORM`, else float64. Raises ``ValueError`` on
+    descriptors of different widths or with NaN / infinite entries (one would silently void the
+    mutual test)."""
+    arrays = [np.asarray(d) for d in (queries, database)]
+    if arrays[0].ndim != 2 or arrays[1].ndim != 2 or arrays[0].shape[1] != arrays[1].shape[1]:
+        raise ValueError(f"descriptors must be [N, D] arrays of one width, got {arrays[0].shape} (queries) "
+                         f"and {arrays[1].shape} (database)")
+    wide = any(a.dtype == np.float64 for a in arrays)
+    tensors = [torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64 if wide else np.float32)) for a in arrays]
+    for name, tensor in zip(("queries", "database"), tensors):
+        if not bool(torch.isfinite(tensor).all()):
+            raise ValueError(f"{name}: descriptors hold NaN or infinite values")
+    longest = max(float(torch.linalg.vector_norm(t, dim=1).max()) if len(t) else 0.0 for t in tensors)
     if longest > FLOAT32_MAX_NORM:
-        query, base = query.double(), base.double()
-    return query, base
+        tensors = [t.double() for t in tensors]
+    return tensors[0], tensors[1]
 
 
 def nearest_neighbour_pairs(queries: np.ndarray, database: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -45,16 +56,21 @@ def nearest_neighbour_pairs(queries: np.ndarray, database: np.ndarray) -> tuple[
 
     Returns ``(forward [Q], backward [B])``: ``forward[i]`` is the row of ``database`` nearest to
     query ``i`` and ``backward[j]`` the query nearest to database row ``j`` (int64). Both must be
-    non-empty.
+    non-empty, finite and of one width (``ValueError`` otherwise).
     """
     query, base = _as_tensors(queries, database)
-    if query.shape[1] != base.shape[1]:
-        raise ValueError(f"descriptor widths differ: {query.shape[1]} (queries) vs {base.shape[1]} (database)")
+    if len(query) == 0 or len(base) == 0:
+        raise ValueError(f"nearest neighbours need non-empty descriptor sets, got {len(query)} and {len(base)} rows")
+    return _blocked_nearest(query, base)
+
+
+def _blocked_nearest(query: torch.Tensor, base: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`nearest_neighbour_pairs` on checked, non-empty tensors of one dtype."""
     query_norms, base_norms = query.square().sum(1), base.square().sum(1)
     forward = torch.empty(len(query), dtype=torch.int64)
     best_distance = torch.full((len(base),), torch.inf, dtype=base.dtype)
     backward = torch.zeros(len(base), dtype=torch.int64)
-    rows = max(1, BLOCK_ELEMENTS // max(1, len(base)))
+    rows = max(1, BLOCK_ELEMENTS // len(base))
     with torch.no_grad():
         for start in range(0, len(query), rows):
             block = slice(start, start + rows)
@@ -73,9 +89,10 @@ def match_features(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences ``(source_indices [K], target_indices [K])``: each source descriptor's
     nearest target descriptor, kept only when the source is also the target's nearest if ``mutual``."""
-    if len(source_descriptors) == 0 or len(target_descriptors) == 0:
+    source, target = _as_tensors(source_descriptors, target_descriptors)
+    if len(source) == 0 or len(target) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    forward, backward = nearest_neighbour_pairs(source_descriptors, target_descriptors)
+    forward, backward = _blocked_nearest(source, target)
     source_indices = np.arange(len(source_descriptors))
     if mutual:
         source_indices = source_indices[backward[forward] == source_indices]

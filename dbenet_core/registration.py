@@ -34,7 +34,7 @@ from dbenet_core.estimation import (
     residuals,
     root_mean_square,
 )
-from dbenet_core.features import describe
+from dbenet_core.features import describe, set_torch_threads
 from dbenet_core.geometry import crop_range, random_sample_indices
 from dbenet_core.matching import correspondences
 
@@ -108,6 +108,7 @@ def compute_features(points: np.ndarray, config: RegistrationConfig, role: str =
     (metres, own frame). Raises :class:`RegistrationError` when the input is unusable or fewer
     keypoints remain than RANSAC samples (``ransac_n``)."""
     points = validate_points(points, role)
+    set_torch_threads(config.descriptor.threads)
     started = time.perf_counter()
     voxel = config.voxel
     kept = crop_range(points, voxel.min_range, voxel.max_range)
@@ -143,6 +144,7 @@ def register(
     :class:`RegistrationError`; a failed estimate returns ``accepted=False`` with ``reason``.
     """
     started = time.perf_counter()
+    set_torch_threads(config.descriptor.threads)
     timings: dict[str, float] = {}
     source_features = _features_of(source, source_features, config, "source", timings)
     target_features = _features_of(target, target_features, config, "target", timings)

@@ -31,7 +31,6 @@ from dbenet_core.geometry import (
 )
 from dbenet_core.io import PointCloudIOError, read_points, read_transform, write_points
 from dbenet_core import matching
-from dbenet_core.features import DescriptorError
 from dbenet_core.matching import correspondences, match_features
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.registration import Odometry, RegistrationError, compute_features, register
@@ -196,9 +195,23 @@ def test_blocked_nearest_neighbours_are_exact_in_both_directions(kind, monkeypat
     assert np.array_equal(backward, _brute_force_nearest(database, queries))
 
 
-def test_matching_rejects_descriptors_of_different_widths():
-    with pytest.raises(ValueError, match="widths differ"):
+def test_matching_rejects_descriptors_of_different_widths_or_non_finite_values():
+    with pytest.raises(ValueError, match="one width"):
         matching.nearest_neighbour_pairs(np.zeros((3, 32), np.float32), np.zeros((3, 33), np.float32))
+    with pytest.raises(ValueError, match="one width"):
+        match_features(np.zeros((0, 32), np.float32), np.zeros((3, 33), np.float32))
+    poisoned = np.eye(4, dtype=np.float32)
+    poisoned[0, 0] = np.nan
+    with pytest.raises(ValueError, match="queries: descriptors hold NaN"):
+        match_features(poisoned, np.eye(4, dtype=np.float32))
+
+
+def test_float64_descriptors_keep_their_precision():
+    """Two float64 rows 1e-6 apart at value 50 would tie after a cast to float32."""
+    database = np.array([[50.0, 0.0], [50.0 + 2e-6, 0.0]])
+    queries = np.array([[50.0 + 1.6e-6, 0.0]])
+    forward, _ = matching.nearest_neighbour_pairs(queries, database)
+    assert forward.tolist() == [1]
 
 
 def test_keypoint_sampling_is_seeded_and_bounded():
@@ -358,7 +371,8 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
     features = compute_features(small, config)
     assert features.descriptors.shape == (len(features.keypoints), 32)
     np.testing.assert_allclose(np.linalg.norm(features.descriptors, axis=1), 1.0, atol=1e-4)
-    moved = compute_features(transform_points(small, invert_transform(KNOWN_MOTION)), config)
+    moved_points = transform_points(small, invert_transform(KNOWN_MOTION))
+    moved = compute_features(moved_points, config)
     result = register(None, None, config, source_features=moved, target_features=features)
     assert result.num_correspondences > 0
     assert _rows_within(result.source_keypoints, moved.keypoints) and _rows_within(result.target_keypoints, features.keypoints)
@@ -373,8 +387,12 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
         torch.set_num_threads(2)
         np.testing.assert_allclose(compute_features(small, single).descriptors, features.descriptors, atol=1e-5)
         assert torch.get_num_threads() == 1
-        with pytest.raises(DescriptorError, match="at least 1"):
-            compute_features(small, config.replace(descriptor=dataclasses.replace(config.descriptor, threads=0)))
+        with pytest.raises(ValueError, match="at least 1"):
+            dataclasses.replace(config.descriptor, threads=0)
+        torch.set_num_threads(2)
+        fpfh_single = fpfh_config().replace(descriptor=dataclasses.replace(fpfh_config().descriptor, threads=1))
+        register(small, moved_points, fpfh_single)
+        assert torch.get_num_threads() == 1, "threads covers FPFH runs too (matching is torch)"
     finally:
         torch.set_num_threads(threads)
 
@@ -382,3 +400,11 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
 def _rows_within(rows: np.ndarray, array: np.ndarray) -> bool:
     """Whether every row of ``rows`` is a row of ``array``."""
     return set(map(tuple, rows.tolist())) <= set(map(tuple, array.tolist()))
+
+
+@pytest.mark.parametrize("section, values", [("match", {"num_keypoints": 0}), ("match", {"num_keypoints": -5}),
+                                             ("descriptor", {"threads": 0}), ("descriptor", {"threads": "2"})])
+def test_counts_in_the_configuration_are_none_or_positive(section, values):
+    """0 means "all" / "torch's default" only as a node parameter; in the configuration it is an error."""
+    with pytest.raises(ValueError, match="at least 1"):
+        RegistrationConfig.from_dict({section: values})

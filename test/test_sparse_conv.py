@@ -106,7 +106,8 @@ def test_convolution_matches_dense_conv3d(device, kernel_size, stride, tensor_st
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize(
-    ("kernel_size", "stride", "tensor_stride"), [(1, 2, 1), (3, 2, 1), (5, 2, 1), (3, 2, 2), (3, 1, 1), (7, 1, 1)]
+    ("kernel_size", "stride", "tensor_stride"),
+    [(1, 1, 1), (1, 2, 1), (3, 2, 1), (5, 2, 1), (3, 2, 2), (3, 1, 1), (7, 1, 1)],
 )
 def test_transposed_convolution_matches_dense_conv_transpose3d(device, kernel_size, stride, tensor_stride, gemm_path):
     fine = random_sites(tensor_stride, device)
@@ -171,7 +172,7 @@ def test_neighbour_table_lists_every_pair_once(onto_itself):
         assert int((table < kernel_map.num_in).sum()) == kernel_map.num_pairs
         for k, (rows_in, rows_out) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
             assert torch.equal(table[rows_out, k].long(), rows_in)
-    assert built.transposed() is built.transposed()
+    assert built.transposed() is built.transposed() and built.transposed().transposed() is built
 
 
 @pytest.mark.parametrize("onto_itself", [True, False])

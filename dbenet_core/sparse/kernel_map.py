@@ -172,7 +172,9 @@ class KernelMap:
 
     @cached_property
     def _transpose(self) -> KernelMap:
-        return KernelMap(self.out_rows, self.in_rows, self.num_out, self.num_in, self.identity_offset)
+        transpose = KernelMap(self.out_rows, self.in_rows, self.num_out, self.num_in, self.identity_offset)
+        transpose.__dict__["_transpose"] = self
+        return transpose
 
     def transposed(self) -> KernelMap:
         """The same pairs with input and output swapped (the map of the adjoint convolution); built once."""

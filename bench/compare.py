@@ -725,8 +725,9 @@ def markdown(report: dict[str, Any], baseline: dict[str, Any] | None = None) -> 
                       report["drive_reference_stages"]),
         "### The node's code path: `replay` over the drive as a rosbag2",
         "The same drive written in the KITTI layout, converted by `kitti2bag` and replayed offline with "
-        "`dbenet_ros.replay.replay` (outdoor preset): bag reading, PointCloud2 decoding, `Odometry`, and every output "
-        "message written to a bag. Latency: per frame, from the decoded cloud to the written outputs.",
+        "`dbenet_ros.replay.replay` (outdoor preset, this run's torch threads; the node's YAML uses 1): bag reading, "
+        "PointCloud2 decoding, `Odometry`, and every output message written to a bag. Latency: per frame, from the "
+        "decoded cloud to the written outputs.",
         replay_section(report["replay"]),
         "## Scaling of the outdoor pipeline (KITTI 1->0)",
         "Both scans subsampled (seeded) to 25 / 50 % or stacked with a copy jittered by "
@@ -757,47 +758,56 @@ def speedup(before: float | None, after: float | None) -> str | None:
     return f"{before / after:.1f}x"
 
 
+def change(before: Any, after: Any, digits: int = 3) -> str:
+    """``before -> after`` with numbers at ``digits`` decimals and ``-`` for a missing value."""
+    def text(value: Any) -> str:
+        if value is None:
+            return "-"
+        return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+    return f"{text(before)} -> {text(after)}"
+
+
 def baseline_section(report: dict[str, Any], baseline: dict[str, Any]) -> str:
     """Before / after tables of the descriptor methods against an earlier run's report: real-pair
-    totals, stages and success, drive frame times and ATE, and the 100 % scaling case."""
+    stages and success, drive frame times and ATE, the reference's frame stages and the scaling
+    cases; whatever the baseline lacks shows as ``-``."""
     def keyed(outcomes: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
         return {(item["case"], item["method"]): item for item in outcomes if item["method"] in ("dbenet", "fpfh")}
 
-    old, new = keyed(baseline["pair_outcomes"]), keyed(report["pair_outcomes"])
+    old = keyed(baseline.get("pair_outcomes", []))
     stage_names = ("features", "matching", "ransac", "refine", "total")
     pair_rows = []
-    for key, item in new.items():
-        before = old.get(key)
-        if before is None:
-            continue
-        pair_rows.append([key[0], key[1]] + [f"{before['stages'].get(name, 0.0):.3f} -> {item['stages'][name]:.3f}"
-                                            for name in stage_names]
-                         + [speedup(before["seconds"], item["seconds"]),
-                            f"{yes_no(before['success'])} -> {yes_no(item['success'])}",
-                            f"{before['rotation_error_deg']:.2f} / {before['translation_error']:.3f} -> "
-                            f"{item['rotation_error_deg']:.2f} / {item['translation_error']:.3f}"])
-    drive_rows = []
-    for method, item in report["drive_summaries"].items():
-        before = baseline["drive_summaries"].get(method)
-        if before is None or method not in ("dbenet", "fpfh"):
-            continue
-        drive_rows.append([method, f"{before['median_s']:.3f} -> {item['median_s']:.3f}",
-                           speedup(before["median_s"], item["median_s"]),
-                           f"{before['p95_s']:.3f} -> {item['p95_s']:.3f}",
-                           f"{before['ate_rmse']:.3f} -> {item['ate_rmse']:.3f}",
-                           f"{percent(before['accepted_rate'])} -> {percent(item['accepted_rate'])}"])
-    old_stages, new_stages = baseline["drive_reference_stages"], report["drive_reference_stages"]
+    for key, item in keyed(report["pair_outcomes"]).items():
+        before = old.get(key, {})
+        errors = [f"{entry['rotation_error_deg']:.2f} / {entry['translation_error']:.3f}" if entry else None
+                  for entry in (before, item)]
+        pair_rows.append([key[0], key[1]]
+                         + [change(before.get("stages", {}).get(name), item["stages"].get(name)) for name in stage_names]
+                         + [speedup(before.get("seconds"), item["seconds"]),
+                            change(yes_no(before.get("success")), yes_no(item["success"])), change(*errors)])
+    old_drive = baseline.get("drive_summaries", {})
+    drive_rows = [[method, change(old_drive.get(method, {}).get("median_s"), item["median_s"]),
+                   speedup(old_drive.get(method, {}).get("median_s"), item["median_s"]),
+                   change(old_drive.get(method, {}).get("p95_s"), item["p95_s"]),
+                   change(old_drive.get(method, {}).get("ate_rmse"), item.get("ate_rmse")),
+                   change(percent(old_drive.get(method, {}).get("accepted_rate")), percent(item["accepted_rate"]))]
+                  for method, item in report["drive_summaries"].items() if method in ("dbenet", "fpfh")]
+    old_stages = baseline.get("drive_reference_stages", {})
     stage_rows = [[name, old_stages.get(name), value, speedup(old_stages.get(name), value)]
-                  for name, value in new_stages.items()]
-    full = {(row["method"], row["fraction"]): row for row in baseline["scaling"]}
-    scaling_rows = [[row["method"], f"{100 * row['fraction']:.0f} %",
-                     f"{full[key]['frame_latency_s']:.3f} -> {row['frame_latency_s']:.3f}",
-                     speedup(full[key]["frame_latency_s"], row["frame_latency_s"]),
-                     f"{full[key]['peak_rss_mib']:.0f} -> {row['peak_rss_mib']:.0f}"]
-                    for row in report["scaling"] if (key := (row["method"], row["fraction"])) in full]
+                  for name, value in report["drive_reference_stages"].items()]
+    old_scaling = {(row["method"], row["fraction"]): row for row in baseline.get("scaling", [])}
+    scaling_rows = []
+    for row in report["scaling"]:
+        before = old_scaling.get((row["method"], row["fraction"]), {})
+        scaling_rows.append([row["method"], f"{100 * row['fraction']:.0f} %",
+                             change(before.get("frame_latency_s"), row["frame_latency_s"]),
+                             speedup(before.get("frame_latency_s"), row["frame_latency_s"]),
+                             change(before.get("peak_rss_mib"), row["peak_rss_mib"], digits=0)])
     return "\n\n".join([
-        f"Baseline: the run of {baseline['started']} (`{baseline['command']}`), same machine; `before -> after` "
-        "in seconds unless marked. Speed-ups are of whole-call times; the machine's load differs between the runs.",
+        f"Baseline: the run of {baseline.get('started', '?')} (`{baseline.get('command', '?')}`), same machine; "
+        "`before -> after` in seconds unless marked. Speed-ups are of whole-call times; the machine's load differs "
+        "between the runs.",
         "Real pairs (stages in seconds, `features` = both clouds):",
         table(["pair", "method"] + [f"{name} s" for name in stage_names] + ["speed-up", "success", "RE deg / TE m"],
               pair_rows),
@@ -884,11 +894,11 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"the shared real data is not at {DATA} (see ../shared/data/README.md)")
     report = run(args)
     plot_scaling(report["scaling"], args.plot)
+    args.markdown.parent.mkdir(parents=True, exist_ok=True)
+    args.markdown.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
     baseline = json.loads(args.baseline.read_text()) if args.baseline.is_file() else None
     text = markdown(report, baseline)
-    args.markdown.parent.mkdir(parents=True, exist_ok=True)
     args.markdown.write_text(text)
-    args.markdown.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
     print(text)
 
 

@@ -13,18 +13,15 @@ operator table of one forward.
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import torch
+from torch.utils.flop_counter import FlopCounterMode
 
-import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
-
-from bench.model import CASES, median_seconds, read_cloud  # noqa: E402
-from dbenet_core.features import cached_model  # noqa: E402
-from dbenet_core.kpconv.blocks import Neighborhood  # noqa: E402
-from dbenet_core.kpconv.pyramid import build_pyramid  # noqa: E402
-from dbenet_core.model.kpfcn import KPFCN, KPFCNInput  # noqa: E402
+from bench.model import CASES, median_seconds, read_cloud
+from dbenet_core.features import cached_model
+from dbenet_core.kpconv.blocks import Neighborhood
+from dbenet_core.kpconv.pyramid import build_pyramid
+from dbenet_core.model.kpfcn import KPFCN, KPFCNInput
 
 
 def hoods(inputs: KPFCNInput) -> tuple[list[Neighborhood], list[Neighborhood]]:

@@ -2,7 +2,8 @@
 cKDTree, on the descriptors of the shared real pairs.
 
 Per pair and descriptor (dbenet with the shipped model, FPFH): both directions of the mutual
-nearest-neighbour test with every keypoint and with the default 5000 sampled keypoints, timed in
+nearest-neighbour test with every keypoint and with the preset's sampled keypoints (indoor 10000,
+outdoor 5000), timed in
 the same process, interleaved (``--repeats`` medians); the reference is the k-d tree, so
 ``x kd-tree`` below 1 means the blocked products are faster. Agreement: the fraction of forward
 and backward neighbours that the two methods pick alike (they differ only on ties).
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from dbenet_core.config import MatchConfig, preset
+from dbenet_core.config import preset
 from dbenet_core.geometry import random_sample_indices
 from dbenet_core.io import read_points
 from dbenet_core.matching import nearest_neighbour_pairs
@@ -60,7 +61,7 @@ def run(repeats: int) -> list[list[object]]:
             config.descriptor.name = descriptor
             source = compute_features(read_points(DATA / source_path), config).descriptors
             target = compute_features(read_points(DATA / target_path), config).descriptors
-            for keypoints in (None, MatchConfig().num_keypoints):
+            for keypoints in (None, config.match.num_keypoints):
                 a = source[random_sample_indices(len(source), keypoints, 0)]
                 b = target[random_sample_indices(len(target), keypoints, 0)]
                 blocked_s, (forward, backward) = median_seconds(nearest_neighbour_pairs, a, b, repeats=repeats)

@@ -23,20 +23,16 @@ norm) and measures, per distinct layer and for the whole chain:
 
 Per-layer figures use the first ``--threads`` value; the whole chain is measured at each value.
 
-The table is written to ``--output`` as Markdown. ``OMP_WAIT_POLICY`` defaults to ``PASSIVE`` (set before
-torch is imported): on a shared, loaded machine OpenMP's spinning wait makes a 2-thread run wait for
-descheduled sibling threads at every parallel region (tens of times slower), which measures the load,
-not the engine.
+The table is written to ``--output`` as Markdown. OpenMP's wait policy is left as the library leaves
+it (the default, spinning); on a loaded machine 2 threads then wait for descheduled siblings at every
+parallel region (see docs/benchmarks/threads.md), so compare only figures of the same run.
 """
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import argparse
 import json
+import os
 import platform
 import resource
 import statistics
@@ -385,7 +381,7 @@ def machine_description(threads: list[int]) -> str:
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     return (
         f"{model}, {os.cpu_count()} cores shared with other jobs (load average {load} when the report was written), "
-        f"torch.set_num_threads {' and '.join(map(str, threads))}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, "
+        f"torch.set_num_threads {' and '.join(map(str, threads))}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'default')}, "
         f"torch {torch.__version__} ({torch.backends.cpu.get_cpu_capability()}), no GPU, Python {platform.python_version()}"
     )
 

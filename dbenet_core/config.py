@@ -49,24 +49,24 @@ class DescriptorConfig:
     ``threads``: torch intra-op threads for the network and the feature matching, set by
     :func:`~dbenet_core.registration.compute_features` and :func:`~dbenet_core.registration.register`
     when it differs; process-wide and sticky: None leaves the current setting (torch's default is
-    one per core). On 2 cores, describing a KITTI
-    scan took 0.60 s with 2 threads and 0.93 s with 1 on an idle machine, but 2.45 s with 2 and
-    0.92 s with 1 while another process kept one core busy: OpenMP threads that have to share a
-    core wait for each other (``bench/threads.py``, docs/benchmarks/threads.md). Where other processes share the cores,
-    as on a robot's computer, 1 is the robust choice.
+    one per core). On 2 cores, describing a KITTI scan took 0.60 s with 2 threads and 0.93 s with 1
+    on an idle machine, but 2.45 s with 2 and 0.92 s with 1 while another process kept one core
+    busy: OpenMP threads that have to share a core wait for each other (``bench/threads.py``,
+    docs/benchmarks/threads.md). Where other processes share the cores, as on a robot's computer,
+    1 is the robust choice.
     """
 
     name: DescriptorName = "dbenet"
     model: str = "indoor"
     device: str = "cpu"
     threads: int | None = None
-
-    def __post_init__(self) -> None:
-        _check_optional_count("descriptor.threads", self.threads)
     fpfh_normal_radius_factor: float = 2.0
     fpfh_feature_radius_factor: float = 5.0
     fpfh_max_nn_normal: int = 30
     fpfh_max_nn_feature: int = 100
+
+    def __post_init__(self) -> None:
+        _check_optional_count("descriptor.threads", self.threads)
 
 
 @dataclass

@@ -92,10 +92,12 @@ class MatchConfig:
 
 @dataclass
 class RansacConfig:
-    """Correspondence RANSAC (Open3D >= 0.12 signature).
+    """Correspondence RANSAC (:func:`dbenet_core.estimation.ransac`; the settings of Open3D's
+    ``registration_ransac_based_on_correspondence`` with EdgeLength + Distance checkers).
 
-    ``distance_factor`` x voxel is the inlier distance in metres. ``time_budget_s`` bounds the
-    wall time of the estimation (checked between RANSAC rounds).
+    ``distance_factor`` x voxel is the inlier distance in metres; ``max_iterations`` caps the
+    samples drawn. ``time_budget_s`` bounds the wall time of the estimation (checked between
+    batches of hypotheses).
     """
 
     distance_factor: float = 1.5

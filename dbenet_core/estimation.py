@@ -1,21 +1,14 @@
-"""Robust pose estimation from correspondences: RANSAC, point-to-plane ICP refinement, covariance
-and acceptance gates.
+"""Pose estimation around RANSAC: correspondence residuals, point-to-plane ICP refinement,
+covariance and acceptance gates.
 
 Every transform is ``T_target_source`` (maps source points into the target frame), metres.
 
-Determinism: :func:`ransac` seeds Open3D's global generator (``o3d.utility.random.seed``) before it
-runs, keypoint sampling is seeded (:mod:`dbenet_core.matching`), and voxelisation, FPFH, matching
-and ICP are deterministic, so a fixed seed gave bit-identical transforms across repeated calls and
-fresh processes here (2 OpenMP threads). Open3D does not guarantee it: its RANSAC evaluates
-hypotheses on several OpenMP threads drawing from that one generator, so which thread gets which
-sample, and where the confidence test stops a round, can depend on scheduling (more so with more
-threads), and where ``time_budget_s`` ends the rounds depends on the machine's speed.
+RANSAC itself is :mod:`dbenet_core.ransac`. Voxelisation, FPFH, matching and ICP are
+deterministic; keypoint sampling (:mod:`dbenet_core.matching`) and RANSAC are seeded.
 """
 
 from __future__ import annotations
 
-import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,20 +16,8 @@ import numpy as np
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.geometry import estimate_normals, invert_transform, motion_magnitude, to_open3d, transform_points
 
-RANSAC_ROUND_ITERATIONS = 5000
 MIN_SIGMA = 1e-3
 UNKNOWN_VARIANCE = 1e6
-
-
-@dataclass
-class RansacEstimate:
-    """Best RANSAC hypothesis: the transform, its correspondence inliers, iterations run (an upper
-    bound: Open3D may stop a round early) and whether the confidence was reached within the caps."""
-
-    transformation: np.ndarray
-    inlier_mask: np.ndarray
-    iterations: int
-    converged: bool
 
 
 @dataclass
@@ -64,67 +45,6 @@ def inlier_mask(source_points: np.ndarray, target_points: np.ndarray, transforma
 def root_mean_square(values: np.ndarray) -> float:
     """RMS of ``values``; 0 for an empty array."""
     return float(np.sqrt(np.mean(np.square(values)))) if len(values) else 0.0
-
-
-def required_iterations(inlier_ratio: float, sample_size: int, confidence: float) -> float:
-    """RANSAC iterations needed to draw one all-inlier sample of ``sample_size`` with ``confidence``."""
-    success = inlier_ratio**sample_size
-    if success <= 0.0:
-        return math.inf
-    if success >= 1.0:
-        return 1.0
-    return math.log(1.0 - confidence) / math.log(1.0 - success)
-
-
-def ransac(source_points: np.ndarray, target_points: np.ndarray, config: RegistrationConfig) -> RansacEstimate:
-    """Open3D correspondence RANSAC on matched pairs (row ``i`` of each array is correspondence ``i``).
-
-    Runs in rounds of :data:`RANSAC_ROUND_ITERATIONS` with Open3D's confidence test inside each round;
-    stops when the best hypothesis so far meets ``config.ransac.confidence``, at
-    ``max_iterations``, or when ``time_budget_s`` is spent, and keeps the hypothesis with most
-    correspondence inliers (ties: smaller residual). EdgeLength + Distance checkers prune samples.
-    """
-    import open3d as o3d
-
-    registration = o3d.pipelines.registration
-    options = config.ransac
-    distance = config.ransac_distance
-    source_cloud, target_cloud = to_open3d(source_points), to_open3d(target_points)
-    pairs = np.repeat(np.arange(len(source_points), dtype=np.int32)[:, None], 2, axis=1)
-    correspondences = o3d.utility.Vector2iVector(pairs)
-    checkers = [
-        registration.CorrespondenceCheckerBasedOnEdgeLength(options.edge_length_threshold),
-        registration.CorrespondenceCheckerBasedOnDistance(distance),
-    ]
-    o3d.utility.random.seed(options.seed)
-    deadline = time.perf_counter() + options.time_budget_s
-    best, best_score, iterations, needed = np.eye(4), (-1, 0.0), 0, math.inf
-    while iterations < options.max_iterations:
-        round_iterations = min(RANSAC_ROUND_ITERATIONS, options.max_iterations - iterations)
-        result = registration.registration_ransac_based_on_correspondence(
-            source_cloud,
-            target_cloud,
-            correspondences,
-            distance,
-            registration.TransformationEstimationPointToPoint(False),
-            options.ransac_n,
-            checkers,
-            registration.RANSACConvergenceCriteria(round_iterations, options.confidence),
-        )
-        iterations += round_iterations
-        score = _hypothesis_score(source_points, target_points, result.transformation, distance)
-        if score > best_score:
-            best, best_score = np.array(result.transformation), score
-        needed = required_iterations(best_score[0] / len(source_points), options.ransac_n, options.confidence)
-        if iterations >= needed or time.perf_counter() >= deadline:
-            break
-    return RansacEstimate(best, inlier_mask(source_points, target_points, best, distance), iterations, iterations >= needed)
-
-
-def _hypothesis_score(source_points: np.ndarray, target_points: np.ndarray, transformation: np.ndarray, distance: float) -> tuple[int, float]:
-    distances = residuals(source_points, target_points, transformation)
-    inliers = distances[distances <= distance]
-    return len(inliers), -root_mean_square(inliers)
 
 
 def evaluate(source_points: np.ndarray, target_points: np.ndarray, transformation: np.ndarray, distance: float) -> tuple[float, float]:

@@ -29,7 +29,6 @@ from dbenet_core.estimation import (
     evaluate,
     inlier_mask,
     point_to_point_information,
-    ransac,
     refine_point_to_plane,
     residuals,
     root_mean_square,
@@ -37,6 +36,7 @@ from dbenet_core.estimation import (
 from dbenet_core.features import describe, set_torch_threads
 from dbenet_core.geometry import crop_range, random_sample_indices
 from dbenet_core.matching import correspondences
+from dbenet_core.ransac import ransac
 
 
 class RegistrationError(ValueError):

@@ -46,7 +46,7 @@ class DescriptorConfig:
     ``model`` is a shipped model name (``indoor``, ``outdoor``) or a checkpoint path; it is used by
     the ``dbenet`` descriptor only. FPFH radii are multiples of the voxel size.
 
-    ``threads``: torch intra-op threads for the network and the feature matching, set by
+    ``threads``: torch intra-op threads for the network, the feature matching and RANSAC, set by
     :func:`~dbenet_core.registration.compute_features` and :func:`~dbenet_core.registration.register`
     when it differs; process-wide and sticky: None leaves the current setting (torch's default is
     one per core). On 2 cores, describing a KITTI scan took 0.60 s with 2 threads and 0.93 s with 1

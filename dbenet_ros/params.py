@@ -89,7 +89,7 @@ CONFIG_PARAMETERS: tuple[ConfigParameter, ...] = (
                     section="descriptor", key="name"),
     ConfigParameter("device", "Torch device of the descriptor network: cpu or cuda[:N]", choices=("cpu", "cuda"),
                     section="descriptor", key="device"),
-    ConfigParameter("threads", "Torch threads of the network and the feature matching (0: leave torch's setting, one per core by default)",
+    ConfigParameter("threads", "Torch threads of the network, the feature matching and RANSAC (0: leave torch's setting, one per core by default)",
                     (0, 1024), section="descriptor", key="threads", to_field=_count_or_none, from_field=_none_to_zero),
     ConfigParameter("min_range", "Points closer than this to the sensor are dropped (metres)", (0.0, 1e4),
                     section="voxel", key="min_range"),

@@ -92,7 +92,7 @@ class MatchConfig:
 
 @dataclass
 class RansacConfig:
-    """Correspondence RANSAC (:func:`dbenet_core.estimation.ransac`; the settings of Open3D's
+    """Correspondence RANSAC (:func:`dbenet_core.ransac.ransac`; the settings of Open3D's
     ``registration_ransac_based_on_correspondence`` with EdgeLength + Distance checkers).
 
     ``distance_factor`` x voxel is the inlier distance in metres; ``max_iterations`` caps the

@@ -196,9 +196,11 @@ class RegistrationConfig:
 def indoor() -> RegistrationConfig:
     """Preset for 3DMatch-like indoor fragments (voxel 0.025 m).
 
-    10000 keypoints per fragment: with the shipped indoor model (inlier ratios below 1 %), 5000
-    lowered the successes over seeds 0-9 on the two shared 3DMatch pairs from 9 / 20 (every
-    keypoint) to 6 / 20; 10000 kept 9 / 20 at a quarter of the all-keypoint matching cost.
+    10000 keypoints per fragment. With the first indoor model (RANSAC inlier ratios below 1 %),
+    5000 lowered the successes over seeds 0-9 on the two shared 3DMatch pairs from 9 / 20 (every
+    keypoint) to 6 / 20, and 10000 kept 9 / 20. With the retrained one (docs/MODELS.md), over seeds
+    0-19, 5000 and 10000 both succeed 36 / 40 times, but only 10000 gets estimates past the
+    30-inlier gate (7 / 40 against 0 / 40).
     """
     return RegistrationConfig(
         voxel=VoxelConfig(voxel_size=0.025),

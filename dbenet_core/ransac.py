@@ -74,6 +74,7 @@ def ransac(source_points: np.ndarray, target_points: np.ndarray, config: Registr
             f"RANSAC needs two [N, 3] arrays with N >= ransac_n = {options.ransac_n}, "
             f"got {tuple(source.shape)} and {tuple(target.shape)}"
         )
+    source32, target32 = source.float(), target.float()
     generator = torch.Generator().manual_seed(options.seed)
     deadline = time.perf_counter() + options.time_budget_s
     best, best_score, iterations, needed = np.eye(4), (-1, 0.0), 0, math.inf
@@ -86,7 +87,7 @@ def ransac(source_points: np.ndarray, target_points: np.ndarray, config: Registr
             samples = distinct_samples(len(source), options.ransac_n, count, generator)
             rotations, translations = _checked_hypotheses(source, target, samples, distance, options.edge_length_threshold)
             if len(rotations):
-                index, score = _best_hypothesis(source, target, rotations, translations, distance)
+                index, score = _best_hypothesis(source32, target32, rotations, translations, distance)
                 if score > best_score:
                     best = make_transform(rotations[index].numpy(), translations[index].numpy())
                     best_score = score
@@ -142,12 +143,11 @@ def _checked_hypotheses(
 
 
 def _best_hypothesis(
-    source: torch.Tensor, target: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, distance: float
+    source32: torch.Tensor, target32: torch.Tensor, rotations: torch.Tensor, translations: torch.Tensor, distance: float
 ) -> tuple[int, tuple[int, float]]:
     """Index and score ``(inliers, -inlier RMSE)`` of the hypothesis with most correspondence inliers
-    (ties: smaller RMSE); residuals in float32, in blocks of :data:`SCORE_ELEMENTS`."""
-    source32, target32 = source.float(), target.float()
-    rows = max(1, SCORE_ELEMENTS // len(source))
+    (ties: smaller RMSE); residuals of the float32 correspondences, in blocks of :data:`SCORE_ELEMENTS`."""
+    rows = max(1, SCORE_ELEMENTS // len(source32))
     counts, squares = [], []
     for start in range(0, len(rotations), rows):
         block = slice(start, start + rows)

@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 from dbenet_core.checkpoints import CheckpointError
 from dbenet_core.config import RegistrationConfig, preset
-from dbenet_core.features import DescriptorError, cached_model
+from dbenet_core.features import DescriptorError, descriptor_model
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.metrics import (
@@ -219,12 +219,13 @@ def load_descriptors(models: dict[str, str]) -> Descriptors:
     clocks, missing = {}, []
     for preset_name, model in models.items():
         configs["fpfh"][preset_name] = descriptor_config(preset_name, "fpfh")
+        config = descriptor_config(preset_name, "dbenet", model)
         try:
-            network = cached_model(model, "cpu")
+            network = descriptor_model(config)
         except (CheckpointError, DescriptorError) as error:
             missing.append(f"{preset_name}: {error}")
             continue
-        configs["dbenet"][preset_name] = descriptor_config(preset_name, "dbenet", model)
+        configs["dbenet"][preset_name] = config
         clocks[preset_name] = NetworkClock(network)
     return Descriptors(configs, clocks, "; ".join(missing) or None)
 
@@ -536,7 +537,7 @@ def scaling_case(method: str, fraction: float, model: str, threads: int, seed: i
     else:
         config = descriptor_config("outdoor", method, model)
         if method == "dbenet":
-            cached_model(model, "cpu")
+            descriptor_model(config)
         before = peak_rss_mib()
         source_features = compute_features(source, config, "source")
         target_features = compute_features(target, config, "target")

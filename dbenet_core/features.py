@@ -68,8 +68,12 @@ def dbenet_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.
         from dbenet_core.model.inference import extract_features
     except ImportError as error:
         raise DescriptorError(f"descriptor 'dbenet' is unavailable: the network does not import ({error})") from error
-    model = cached_model(config.descriptor.model, config.descriptor.device)
-    return extract_features(model, np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size)
+    return extract_features(descriptor_model(config), np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size)
+
+
+def descriptor_model(config: RegistrationConfig):
+    """The network of ``config.descriptor`` (model name or checkpoint path, device), loaded once per process."""
+    return cached_model(config.descriptor.model, config.descriptor.device)
 
 
 def set_torch_threads(threads: int | None) -> None:

@@ -39,7 +39,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dbenet_core.checkpoints import CheckpointError
-from dbenet_core.features import DescriptorError, cached_model
+from dbenet_core.features import DescriptorError, descriptor_model
 from dbenet_core.registration import Odometry, RegistrationError, register
 from dbenet_ros.outputs import (
     ALIGNED_POINTS,
@@ -202,7 +202,7 @@ class RegisterNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         self.settings, self.config = declare_parameters(self)
         if self.config.descriptor.name == "dbenet":
-            cached_model(self.config.descriptor.model, self.config.descriptor.device)
+            descriptor_model(self.config)
         self._slot: LatestSlot[tuple[Scan, Scan | None]] = LatestSlot()
         self._processed = 0
         self._messages_received = 0

@@ -108,6 +108,10 @@ class RansacConfig:
     edge_length_threshold: float = 0.9
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.confidence <= 1.0:
+            raise ValueError(f"ransac.confidence must be in [0, 1], got {self.confidence!r}")
+
 
 @dataclass
 class RefineConfig:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
-from dbenet_core.geometry import estimate_normals, invert_transform, motion_magnitude, to_open3d, transform_points
+from dbenet_core.geometry import estimate_normals, invert_transform, motion_magnitude, skew, to_open3d, transform_points
 
 MIN_SIGMA = 1e-3
 UNKNOWN_VARIANCE = 1e6
@@ -96,7 +96,7 @@ def point_to_point_information(target_points: np.ndarray) -> np.ndarray:
     (m), ``J = [I, -[x]_x]``, in (x, y, z, roll, pitch, yaw) order (small-angle rotation); the
     convention of Open3D (reordered) and of the 3DMatch gt.info files."""
     points = np.asarray(target_points, dtype=np.float64)
-    skew_sum = _skew(points.sum(axis=0))
+    skew_sum = skew(points.sum(axis=0))
     rotation_block = np.einsum("ni,nj->ij", points, points)
     information = np.zeros((6, 6))
     information[:3, :3] = len(points) * np.eye(3)
@@ -106,20 +106,17 @@ def point_to_point_information(target_points: np.ndarray) -> np.ndarray:
     return information
 
 
-def _skew(vector: np.ndarray) -> np.ndarray:
-    x, y, z = vector
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def covariance_from_information(information: np.ndarray, inlier_rmse: float, num_points: int) -> np.ndarray:
     """6x6 covariance ``sigma^2 H^-1`` (m^2, rad^2; x, y, z, roll, pitch, yaw) of the information
     ``H`` of ``num_points`` residuals with RMSE ``inlier_rmse`` (m), ``sigma = max(inlier_rmse, MIN_SIGMA)``; ``UNKNOWN_VARIANCE`` on the diagonal when fewer than 3 points
-    constrain the pose. Degenerate directions get very large variances (tiny ridge, no pseudo-inverse)."""
+    constrain the pose. Degenerate directions get very large variances (tiny ridge, no pseudo-inverse),
+    capped at ``UNKNOWN_VARIANCE`` along the covariance's principal axes, so it stays positive definite."""
     if num_points < 3:
         return UNKNOWN_VARIANCE * np.eye(6)
     ridge = 1e-9 * max(float(np.trace(information)), 1.0) * np.eye(6)
     covariance = max(inlier_rmse, MIN_SIGMA) ** 2 * np.linalg.inv(information + ridge)
-    return np.minimum((covariance + covariance.T) / 2.0, UNKNOWN_VARIANCE)
+    variances, axes = np.linalg.eigh((covariance + covariance.T) / 2.0)
+    return (axes * np.clip(variances, MIN_SIGMA**4, UNKNOWN_VARIANCE)) @ axes.T
 
 
 def check_gates(
@@ -127,8 +124,10 @@ def check_gates(
 ) -> str | None:
     """The first acceptance gate the estimate fails, as a message naming the gate, or None when it
     passes all: min inliers, min fitness, max inlier RMSE (m), max jump (m, deg) relative to the
-    prior (identity when no prior)."""
+    prior (identity when no prior). A non-finite estimate fails first."""
     gates = config.gates
+    if not (np.isfinite(fitness) and np.isfinite(inlier_rmse) and np.isfinite(transformation).all()):
+        return "gate finite: the estimate holds NaN or infinite values"
     if num_inliers < gates.min_inliers:
         return f"gate min_inliers: {num_inliers} inlier correspondences < {gates.min_inliers}"
     if fitness < gates.min_fitness:

@@ -31,6 +31,12 @@ def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return moved.astype(points.dtype, copy=False)
 
 
+def skew(vector: np.ndarray) -> np.ndarray:
+    """The 3x3 matrix ``[v]x`` with ``[v]x @ w == np.cross(v, w)``."""
+    x, y, z = vector
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
     """The rotation (orthonormal, det +1) nearest a 3x3 ``matrix`` in the Frobenius norm (SVD projection)."""
     left, _, right = np.linalg.svd(matrix)

@@ -44,9 +44,10 @@ class RansacEstimate:
 
 
 def required_iterations(inlier_ratio: float, sample_size: int, confidence: float) -> float:
-    """RANSAC iterations needed to draw one all-inlier sample of ``sample_size`` with ``confidence``."""
+    """RANSAC iterations needed to draw one all-inlier sample of ``sample_size`` with ``confidence``
+    (in [0, 1]; 1 is never reached, so RANSAC then runs to its iteration cap or time budget)."""
     success = inlier_ratio**sample_size
-    if success <= 0.0:
+    if success <= 0.0 or confidence >= 1.0:
         return math.inf
     if success >= 1.0:
         return 1.0

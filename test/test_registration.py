@@ -11,8 +11,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dbenet_core.checkpoints import save_checkpoint
-from dbenet_core.config import GateConfig, MatchConfig, RefineConfig, RegistrationConfig, indoor, with_voxel_size
+from dbenet_core.config import GateConfig, MatchConfig, RansacConfig, RefineConfig, RegistrationConfig, indoor, with_voxel_size
 from dbenet_core.estimation import (
+    UNKNOWN_VARIANCE,
     check_gates,
     covariance_from_information,
     open3d_to_xyzrpy,
@@ -241,9 +242,21 @@ def test_point_to_point_information_matches_open3d_in_xyz_rpy_order():
     assert covariance[0, 0] == pytest.approx(1e-4 * np.linalg.inv(information)[0, 0], rel=1e-6)
 
 
+def test_degenerate_covariance_is_capped_and_stays_positive_definite():
+    collinear = np.array([[-1.0, 0.5, 0.0], [0.0, 0.5, 0.0], [1.0, 0.5, 0.0]])  # rotation about the line is free
+    covariance = covariance_from_information(point_to_point_information(collinear), inlier_rmse=0.5, num_points=3)
+    variances = np.linalg.eigvalsh(covariance)
+    assert variances.min() > 0 and variances.max() <= UNKNOWN_VARIANCE * (1 + 1e-9)
+    np.testing.assert_allclose(covariance, covariance.T)
+
+
 def test_required_iterations_follows_the_ransac_formula():
     assert required_iterations(0.5, 3, 0.999) == pytest.approx(np.log(0.001) / np.log(1 - 0.125))
     assert required_iterations(0.0, 3, 0.999) == np.inf
+    assert required_iterations(0.5, 3, 1.0) == np.inf, "confidence 1: run to the cap, never log(0)"
+    assert required_iterations(0.5, 3, 0.0) == 0.0
+    with pytest.raises(ValueError, match="ransac.confidence"):
+        RansacConfig(confidence=1.5)
 
 
 def outlier_correspondences(count: int, inlier_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -341,6 +354,8 @@ def test_gates_name_the_failing_gate():
     assert check_gates(50, 0.5, 0.01, step @ step, step, config) is None
     turn = make_transform(Rotation.from_euler("z", 15, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
     assert "max_rotation_deg" in check_gates(50, 0.5, 0.01, turn, None, config)
+    assert "finite" in check_gates(50, np.nan, 0.01, step, None, config)
+    assert "finite" in check_gates(50, 0.5, 0.01, np.full((4, 4), np.nan), None, config)
 
 
 # ---- register() --------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.geometry import invert_transform, transform_points
+from dbenet_core.geometry import invert_transform, skew, transform_points
 from dbenet_core.registration import OdometryStep, RegistrationResult
 from msg_tools.diagnostics import diagnostic_array
 from msg_tools.markers import correspondence_markers
@@ -47,11 +47,9 @@ def compose_pose_covariance(pose_covariance: np.ndarray, T_odom_target: np.ndarr
     the odom frame with the adjoint of ``T_odom_target`` and added (independent increments).
     """
     rotation, translation = T_odom_target[:3, :3], T_odom_target[:3, 3]
-    skew = np.array([[0.0, -translation[2], translation[1]], [translation[2], 0.0, -translation[0]],
-                     [-translation[1], translation[0], 0.0]])
     adjoint = np.zeros((6, 6))
     adjoint[:3, :3] = rotation
-    adjoint[:3, 3:] = skew @ rotation
+    adjoint[:3, 3:] = skew(translation) @ rotation
     adjoint[3:, 3:] = rotation
     return pose_covariance + adjoint @ relative_covariance @ adjoint.T
 
@@ -92,6 +90,14 @@ def result_values(result: RegistrationResult) -> dict[str, object]:
     }
 
 
+def step_values(step: OdometryStep) -> dict[str, object]:
+    """Diagnostic figures of an odometry step: its registration's (none on a first or
+    re-initialising scan) and the current run of rejections."""
+    values = {} if step.result is None else result_values(step.result)
+    values["consecutive_rejections"] = step.consecutive_rejections
+    return values
+
+
 class OutputBuilder:
     """Builds the output messages in ``flavour`` ("rclpy" or a rosbags Typestore)."""
 
@@ -106,19 +112,22 @@ class OutputBuilder:
         self._previous_stamp_ns: int | None = None
 
     def registration(self, result: RegistrationResult, source_points: np.ndarray, stamp_ns: int,
-                     target_frame: str) -> dict[str, Any]:
+                     target_frame: str, target_stamp_ns: int) -> dict[str, Any]:
         """Pose (T_target_source), markers and aligned cloud of an accepted registration, in the
-        target frame, stamped with the source stamp."""
+        target frame. The pose carries the source stamp (DESIGN); the markers and the aligned cloud
+        are points in the target cloud's frame, so they carry the target stamp: a TF consumer (RViz
+        with fixed frame odom) then places them where the target scan was, also when both clouds
+        share one sensor frame_id, as consecutive scans do."""
         T, options, flavour = result.transformation, self.options, self.flavour
         messages = {POSE: pose_with_covariance_stamped(
             T, result.covariance, stamp_ns=stamp_ns, frame_id=target_frame, flavour=flavour)}
         if options.markers:
             messages[CORRESPONDENCES] = correspondence_markers(
                 transform_points(result.source_keypoints, T), result.target_keypoints, result.inlier_mask,
-                stamp_ns=stamp_ns, frame_id=target_frame, max_markers=options.max_markers, flavour=flavour)
+                stamp_ns=target_stamp_ns, frame_id=target_frame, max_markers=options.max_markers, flavour=flavour)
         if options.aligned:
             messages[ALIGNED_POINTS] = encode_pointcloud2(
-                transform_points(source_points, T), stamp_ns=stamp_ns, frame_id=target_frame, flavour=flavour)
+                transform_points(source_points, T), stamp_ns=target_stamp_ns, frame_id=target_frame, flavour=flavour)
         return messages
 
     def odometry_step(self, step: OdometryStep, points: np.ndarray, stamp_ns: int, frame_id: str) -> dict[str, Any]:
@@ -129,11 +138,12 @@ class OutputBuilder:
             return {}
         messages: dict[str, Any] = {}
         twist = twist_covariance = None
+        previous = self._previous_stamp_ns  # the reference scan's: the last accepted or re-initialising one
         if result is not None:
             self.pose_covariance = compose_pose_covariance(
                 self.pose_covariance, step.pose @ invert_transform(result.transformation), result.covariance)
-            messages.update(self.registration(result, points, stamp_ns, frame_id))
-            previous = self._previous_stamp_ns
+            messages.update(self.registration(result, points, stamp_ns, frame_id,
+                                              stamp_ns if previous is None else previous))
             if previous is not None and stamp_ns > previous:
                 twist, twist_covariance = twist_of(result.transformation, result.covariance, (stamp_ns - previous) * 1e-9)
         self._previous_stamp_ns = stamp_ns

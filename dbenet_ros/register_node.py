@@ -52,6 +52,7 @@ from dbenet_ros.outputs import (
     OutputOptions,
     result_values,
     step_status,
+    step_values,
 )
 from dbenet_ros.params import ParameterError, declare_parameters
 from msg_tools.messages import rclpy_message_class, stamp_ns_of
@@ -112,6 +113,7 @@ class LatestSlot(Generic[T]):
         self.dropped = 0
 
     def put(self, item: T) -> None:
+        """Hold ``item``, replacing (and counting as dropped) an item not taken yet."""
         with self._condition:
             if self._item is not None:
                 self.dropped += 1
@@ -127,6 +129,7 @@ class LatestSlot(Generic[T]):
             return item
 
     def close(self) -> None:
+        """Close the slot: :meth:`take` returns the item still held, if any, then None."""
         with self._condition:
             self._closed = True
             self._condition.notify_all()
@@ -143,10 +146,12 @@ class Scan:
 
     @property
     def stamp_ns(self) -> int:
+        """The message's header stamp (ns)."""
         return stamp_ns_of(self.msg.header)
 
     @property
     def frame_id(self) -> str:
+        """The message's header frame_id."""
         return self.msg.header.frame_id
 
 
@@ -336,15 +341,14 @@ class RegisterNode(Node):
         points = self._points_of(scan)
         step = self._odometry.register_frame(points)
         self._publish(self._outputs.odometry_step(step, points, scan.stamp_ns, scan.frame_id))
-        values = {} if step.result is None else result_values(step.result)
-        values["consecutive_rejections"] = step.consecutive_rejections
-        self._report(scan, *step_status(step, self.settings.max_consecutive_rejections), values)
+        self._report(scan, *step_status(step, self.settings.max_consecutive_rejections), step_values(step))
 
     def _process_pair(self, source: Scan, target: Scan) -> None:
         result = register(self._points_of(source), self._points_of(target), self.config)
         values = {**result_values(result), "target_stamp_ns": target.stamp_ns}
         if result.accepted:
-            self._publish(self._outputs.registration(result, source.points, source.stamp_ns, target.frame_id))
+            self._publish(self._outputs.registration(
+                result, source.points, source.stamp_ns, target.frame_id, target.stamp_ns))
             self._report(source, "OK", "accepted", values)
         else:
             self._report(source, "WARN", f"rejected ({result.reason})", values)

@@ -43,7 +43,7 @@ from dbenet_core.config import RegistrationConfig
 from dbenet_core.datasets.kitti import KittiError, read_calib, read_poses, velo_poses_from_camera
 from dbenet_core.features import DescriptorError
 from dbenet_core.registration import Odometry, RegistrationError
-from dbenet_ros.outputs import DIAGNOSTICS, OutputBuilder, OutputOptions, result_values, step_status
+from dbenet_ros.outputs import DIAGNOSTICS, OutputBuilder, OutputOptions, step_status, step_values
 from dbenet_ros.params import DEFAULT_PRESET, NODE_PARAMETERS, ParameterError, check_node_values, registration_config
 from dbenet_ros.trajectory import (
     Trajectory,
@@ -179,6 +179,8 @@ def replay(
                     step = odometry.register_frame(cloud.cloud.xyz)
                 except RegistrationError as err:
                     refusal = str(err)
+                except Exception as err:  # noqa: BLE001 - like the node: one frame's failure must not end the run
+                    refusal = f"registration failed: {type(err).__name__}: {err}"
             if refusal is not None:
                 counts.refused += 1
                 counts.refused_reasons.append(f"cloud {index}: {refusal}")
@@ -191,8 +193,7 @@ def replay(
             counts.reinitialisations += int(step.reinitialized)
             messages = outputs.odometry_step(step, cloud.cloud.xyz, cloud.stamp_ns, cloud.frame_id)
             level, text = step_status(step, max_consecutive_rejections)
-            values = {} if step.result is None else result_values(step.result)
-            messages[DIAGNOSTICS] = outputs.diagnostics(level, text, values, cloud.stamp_ns)
+            messages[DIAGNOSTICS] = outputs.diagnostics(level, text, step_values(step), cloud.stamp_ns)
             for name, msg in messages.items():
                 writer.write(name if name.startswith("/") else f"/{name}", msg, cloud.stamp_ns)
             if step.accepted or step.reinitialized:

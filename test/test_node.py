@@ -153,6 +153,8 @@ def test_sequential_mode_follows_a_synthetic_drive_with_sim_time(context, drive)
     assert all(msg.twist.twist.linear.x > 1.0 for msg in odometry[1:]), "the car drives forward at several m/s"
     markers = probe.outputs("correspondences")
     assert markers and all(m.header.frame_id == FRAME for array in markers for m in array.markers)
+    assert [stamp_ns_of(array.markers[0].header) for array in markers] == stamps[:-1], \
+        "markers lie in the reference (previous) scan's frame and carry its stamp"
     assert any(len(m.points) > 0 for array in markers for m in array.markers)
 
 
@@ -186,6 +188,7 @@ def test_pair_mode_returns_the_known_transform_in_the_target_frame(context, driv
     aligned = probe.outputs("aligned_points")[0]
     assert aligned.header.frame_id == "target_frame" and aligned.width == len(drive.scans[source_index])
     assert probe.outputs("correspondences")[0].markers[0].header.frame_id == "target_frame"
+    assert stamp_ns_of(aligned.header) == target_stamp, "points in the target frame carry the target stamp"
 
 
 def _cloud_without_z(num_points: int, stamp_ns: int) -> PointCloud2:

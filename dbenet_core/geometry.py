@@ -77,6 +77,14 @@ def motion_magnitude(transform: np.ndarray) -> tuple[float, float]:
     return rotation_angle_deg(transform[:3, :3]), float(np.linalg.norm(transform[:3, 3]))
 
 
+def scale_motion(transform: np.ndarray, factor: float) -> np.ndarray:
+    """Constant-velocity extrapolation of a rigid motion: its rotation vector and its translation
+    scaled by ``factor`` (0 gives the identity, 1 the motion, 2 about twice it; the screw's
+    curvature is ignored, as in constant-velocity motion models)."""
+    rotation = Rotation.from_rotvec(Rotation.from_matrix(transform[:3, :3]).as_rotvec() * factor).as_matrix()
+    return make_transform(rotation, np.asarray(transform[:3, 3]) * factor)
+
+
 def crop_range(points: np.ndarray, min_range: float = 0.0, max_range: float = np.inf) -> np.ndarray:
     """Keep points whose distance to the frame origin (the sensor) is within ``[min_range, max_range]`` metres."""
     distance = np.linalg.norm(points, axis=1)

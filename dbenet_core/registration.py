@@ -34,7 +34,7 @@ from dbenet_core.estimation import (
     root_mean_square,
 )
 from dbenet_core.features import describe, set_torch_threads
-from dbenet_core.geometry import crop_range, random_sample_indices
+from dbenet_core.geometry import crop_range, random_sample_indices, scale_motion
 from dbenet_core.matching import correspondences
 from dbenet_core.ransac import ransac
 
@@ -252,11 +252,14 @@ class Odometry:
     """Sequential scan-to-scan registration with a constant-velocity prior.
 
     Each frame is registered against the last accepted scan, whose :class:`Features` are reused.
-    The prior is the last accepted one-frame relative motion, compounded once per frame rejected
-    since then; it seeds the ICP refinement and the jump gates (a motion accepted across a gap of
-    rejected frames does not replace the one-frame motion). After ``max_consecutive_rejections`` rejections
-    in a row the next scan becomes the new reference (the pose continues from the last accepted
-    pose, the prior restarts from identity).
+    The prior seeds the ICP refinement and is the reference of the jump gates. When frames come
+    with stamps (seconds), it is the last accepted relative motion scaled to the time since the
+    reference scan (:func:`~dbenet_core.geometry.scale_motion`), so frames dropped or rejected in
+    between (a busy node drops frames) stretch it as they should. Without stamps it is the last
+    accepted one-frame motion, compounded once per frame rejected since then (a motion accepted
+    across a gap of rejected frames does not replace the one-frame motion). After
+    ``max_consecutive_rejections`` rejections in a row the next scan becomes the new reference
+    (the pose continues from the last accepted pose, the prior restarts from identity).
     """
 
     def __init__(self, config: RegistrationConfig, max_consecutive_rejections: int = 5) -> None:
@@ -269,26 +272,37 @@ class Odometry:
         self.pose = np.eye(4)
         self.poses: list[np.ndarray] = []
         self._reference: Features | None = None
+        self._reference_stamp: float | None = None
         self._motion = np.eye(4)
+        self._motion_seconds: float | None = None
         self._rejections = 0
 
-    def register_frame(self, points: np.ndarray) -> OdometryStep:
-        """Register ``[N, 3]`` points (metres, sensor frame) against the previous accepted scan."""
+    def register_frame(self, points: np.ndarray, stamp_s: float | None = None) -> OdometryStep:
+        """Register ``[N, 3]`` points (metres, sensor frame), taken at ``stamp_s`` seconds when
+        known, against the previous accepted scan."""
         features = compute_features(points, self.config, "scan")
         if self._reference is None or self._rejections >= self.max_consecutive_rejections:
             reinitialized = self._reference is not None
-            self._reference, self._motion, self._rejections = features, np.eye(4), 0
+            self._reference, self._reference_stamp = features, stamp_s
+            self._motion, self._motion_seconds, self._rejections = np.eye(4), None, 0
             if not reinitialized:
                 self.poses.append(self.pose.copy())
             return OdometryStep(None, self.pose.copy(), not reinitialized, reinitialized, 0)
-        prior = np.linalg.matrix_power(self._motion, self._rejections + 1)
+        elapsed = None if stamp_s is None or self._reference_stamp is None else stamp_s - self._reference_stamp
+        timed = elapsed is not None and elapsed > 0
+        if timed and self._motion_seconds:
+            prior = scale_motion(self._motion, elapsed / self._motion_seconds)
+        else:
+            prior = np.linalg.matrix_power(self._motion, self._rejections + 1)
         result = register(None, None, self.config, source_features=features, target_features=self._reference, prior=prior)
         if result.accepted:
             self.pose = self.pose @ result.transformation
             self.poses.append(self.pose.copy())
-            if self._rejections == 0:
-                self._motion = result.transformation
-            self._reference, self._rejections = features, 0
+            if timed:
+                self._motion, self._motion_seconds = result.transformation, elapsed
+            elif self._rejections == 0:
+                self._motion, self._motion_seconds = result.transformation, None
+            self._reference, self._reference_stamp, self._rejections = features, stamp_s, 0
         else:
             self._rejections += 1
         return OdometryStep(result, self.pose.copy(), result.accepted, False, self._rejections)

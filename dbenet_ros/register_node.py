@@ -339,7 +339,7 @@ class RegisterNode(Node):
     def _process_scan(self, scan: Scan) -> None:
         self._warn_on_frame_mismatch(scan.frame_id)
         points = self._points_of(scan)
-        step = self._odometry.register_frame(points)
+        step = self._odometry.register_frame(points, scan.stamp_ns * 1e-9)
         self._publish(self._outputs.odometry_step(step, points, scan.stamp_ns, scan.frame_id))
         self._report(scan, *step_status(step, self.settings.max_consecutive_rejections), step_values(step))
 

@@ -176,7 +176,7 @@ def replay(
             refusal = cloud.error if isinstance(cloud, MalformedCloud) else None
             if refusal is None:
                 try:
-                    step = odometry.register_frame(cloud.cloud.xyz)
+                    step = odometry.register_frame(cloud.cloud.xyz, cloud.stamp_ns * 1e-9)
                 except RegistrationError as err:
                     refusal = str(err)
                 except Exception as err:  # noqa: BLE001 - like the node: one frame's failure must not end the run

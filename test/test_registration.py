@@ -24,7 +24,9 @@ from dbenet_core.geometry import (
     invert_transform,
     make_transform,
     random_sample_indices,
+    rotation_angle_deg,
     rotation_to_quaternion,
+    scale_motion,
     transform_errors,
     transform_points,
     voxel_downsample,
@@ -456,6 +458,33 @@ def test_odometry_reinitialises_after_consecutive_rejections():
     assert steps[3].reinitialized and steps[3].result is None
     assert "min_inliers" in steps[1].result.reason
     assert all(np.array_equal(step.pose, np.eye(4)) for step in steps)
+
+
+def test_stamped_frames_stretch_the_motion_prior_over_dropped_frames():
+    scans, poses = _drive(6)
+    # One frame moves 0.16 m and 3 deg: the gates pass one frame's deviation from the prior
+    # (the first registration's prior is the identity), not two.
+    config = fpfh_config(refine=RefineConfig(method="point_to_plane"),
+                         gates=GateConfig(max_translation=0.25, max_rotation_deg=4.5))
+    frames = [0, 1, 2, 5]  # frames 3 and 4 dropped: the last motion is three one-frame motions
+    stamped, counted = Odometry(config), Odometry(config)
+    stamped_steps = [stamped.register_frame(scans[i], stamp_s=0.1 * i) for i in frames]
+    counted_steps = [counted.register_frame(scans[i]) for i in frames]
+    assert all(step.accepted for step in stamped_steps)
+    rotation_error, translation_error = transform_errors(stamped.pose, poses[5])
+    assert rotation_error < 0.5 and translation_error < 0.02
+    assert [step.accepted for step in counted_steps] == [True, True, True, False], \
+        "without stamps the prior is one frame's motion, and the jump gate refuses the triple step"
+    assert "max_" in counted_steps[3].result.reason
+
+
+def test_scale_motion_extrapolates_a_constant_velocity():
+    step = make_transform(Rotation.from_euler("z", 3.0, degrees=True).as_matrix(), [0.15, 0.0, 0.0])
+    np.testing.assert_allclose(scale_motion(step, 0.0), np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(scale_motion(step, 1.0), step, atol=1e-12)
+    doubled = scale_motion(step, 2.0)
+    assert rotation_angle_deg(doubled[:3, :3]) == pytest.approx(6.0)
+    np.testing.assert_allclose(doubled[:3, 3], [0.3, 0.0, 0.0])
 
 
 # ---- the DBENet descriptor -------------------------------------------------------------------

@@ -476,6 +476,9 @@ def test_stamped_frames_stretch_the_motion_prior_over_dropped_frames():
     assert [step.accepted for step in counted_steps] == [True, True, True, False], \
         "without stamps the prior is one frame's motion, and the jump gate refuses the triple step"
     assert "max_" in counted_steps[3].result.reason
+    rewound = Odometry(config)  # a stamp that does not advance (a looping bag) falls back to the frame count
+    rewound_steps = [rewound.register_frame(scans[i], stamp_s=s) for i, s in zip(frames[:3], (5.0, 5.1, 5.1))]
+    assert all(step.accepted for step in rewound_steps)
 
 
 def test_scale_motion_extrapolates_a_constant_velocity():

@@ -30,6 +30,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from dbenet_core import __version__
+from dbenet_core.errors import InputError
 from dbenet_core.model.config import ModelConfig, ModelConfigError
 from dbenet_core.model.dbenet import FCGF, build_model
 
@@ -42,7 +43,7 @@ STATE_DICT_WRAPPERS = ("state_dict", "model_state_dict", "model")
 ImportKind = Literal["imfnet", "fcgf"]
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A checkpoint that cannot be read, is not shipped, or does not fit the network."""
 
 

@@ -13,6 +13,7 @@ from typing import Callable
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.errors import InputError
 from dbenet_core.geometry import estimate_normals, voxel_downsample
 
 Descriptor = Callable[[np.ndarray, RegistrationConfig], tuple[np.ndarray, np.ndarray]]
@@ -20,7 +21,7 @@ Descriptor = Callable[[np.ndarray, RegistrationConfig], tuple[np.ndarray, np.nda
 DESCRIPTORS: dict[str, Descriptor] = {}
 
 
-class DescriptorError(ValueError):
+class DescriptorError(InputError):
     """A descriptor that is unknown or cannot run here (e.g. the network stack fails to import)."""
 
 

@@ -12,13 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
+from dbenet_core.errors import InputError
 from dbenet_core.geometry import nearest_rotation
 
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".bin")
 ROTATION_TOLERANCE = 1e-2
 
 
-class PointCloudIOError(ValueError):
+class PointCloudIOError(InputError):
     """A point-cloud or transform file is missing, malformed or of an unsupported type."""
 
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.errors import InputError
 from dbenet_core.estimation import (
     check_gates,
     covariance_from_information,
@@ -39,7 +40,7 @@ from dbenet_core.matching import correspondences
 from dbenet_core.ransac import ransac
 
 
-class RegistrationError(ValueError):
+class RegistrationError(InputError):
     """Unusable input: an empty, malformed or non-finite cloud, or too few points for the estimator."""
 
 

@@ -21,9 +21,10 @@ from typing import Any
 
 from dbenet_core import config as core_config
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.errors import InputError
 
 
-class ParameterError(ValueError):
+class ParameterError(InputError):
     """A parameter value outside its choices or range; the message names the parameter."""
 
 

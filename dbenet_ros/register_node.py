@@ -39,6 +39,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dbenet_core.checkpoints import CheckpointError
+from dbenet_core.errors import InputError
 from dbenet_core.features import DescriptorError, descriptor_model
 from dbenet_core.registration import Odometry, RegistrationError, register
 from dbenet_ros.outputs import (
@@ -69,7 +70,7 @@ TF_DEPTH = 100
 T = TypeVar("T")
 
 
-class InputRejected(ValueError):
+class InputRejected(InputError):
     """A message the node refuses before registration (e.g. more points than ``max_input_points``)."""
 
 

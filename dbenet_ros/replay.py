@@ -41,6 +41,7 @@ from tqdm import tqdm
 from dbenet_core.checkpoints import CheckpointError
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.datasets.kitti import KittiError, read_calib, read_poses, velo_poses_from_camera
+from dbenet_core.errors import InputError
 from dbenet_core.features import DescriptorError
 from dbenet_core.registration import Odometry, RegistrationError
 from dbenet_ros.outputs import DIAGNOSTICS, OutputBuilder, OutputOptions, step_status, step_values
@@ -63,7 +64,7 @@ NODE_SECTION = "dbenet_register"
 DEFAULT_MAX_REJECTIONS = next(spec.default for spec in NODE_PARAMETERS if spec.name == "max_consecutive_rejections")
 
 
-class ReplayError(ValueError):
+class ReplayError(InputError):
     """Unusable replay input: output folder in use, bad parameters file, ground truth that does not fit."""
 
 

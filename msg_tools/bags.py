@@ -25,6 +25,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.serde import SerdeError
 from rosbags.typesys.base import TypesysError
 
+from dbenet_core.errors import InputError
 from msg_tools.messages import jazzy_typestore, stamp_ns_of
 from msg_tools.pointcloud2 import DecodedCloud, PointCloud2Error, decode_pointcloud2
 
@@ -60,7 +61,7 @@ TRANSIENT_LOCAL_QOS = Qos(
 )
 
 
-class BagError(RuntimeError):
+class BagError(InputError):
     """A bag that cannot be opened, read or written, or a topic that cannot be chosen."""
 
 

@@ -18,6 +18,8 @@ import numpy as np
 from rosbags.interfaces import Nodetype, Typestore
 from rosbags.typesys import Stores, get_typestore
 
+from dbenet_core.errors import InputError
+
 Flavour = Union[Literal["rclpy", "rosbags"], Typestore]
 
 NANOSECONDS_PER_SECOND = 1_000_000_000
@@ -39,7 +41,7 @@ _NUMPY_OF_ROS_BASE = {
 }
 
 
-class MessageError(ValueError):
+class MessageError(InputError):
     """Invalid input to a message builder (wrong shape, non-finite value, unknown flavour)."""
 
 

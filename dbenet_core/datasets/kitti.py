@@ -21,12 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
+from dbenet_core.errors import InputError
+
 VALUES_PER_POINT = 4
 VALUES_PER_MATRIX = 12
 SCAN_NAME_FORMAT = "{:06d}.bin"
 
 
-class KittiError(ValueError):
+class KittiError(InputError):
     """A KITTI file or folder that is missing or malformed; the message names the file and problem."""
 
 

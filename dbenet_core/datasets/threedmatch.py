@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
+from dbenet_core.errors import InputError
 from dbenet_core.io import read_points
 
 BENCHMARKS = ("3DMatch", "3DLoMatch")
 FRAGMENT_SUFFIXES = (".ply", ".npy")
 
 
-class ThreeDMatchError(ValueError):
+class ThreeDMatchError(InputError):
     """A missing or malformed 3DMatch file or folder; the message names it."""
 
 

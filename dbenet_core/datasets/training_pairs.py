@@ -26,13 +26,14 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from dbenet_core.datasets.kitti import KittiError, KittiSequence, read_velodyne_bin
+from dbenet_core.errors import InputError
 from dbenet_core.geometry import transform_points
 from dbenet_core.sparse import quantize
 
 RotationMode = Literal["so3", "z", "none"]
 
 
-class TrainingDataError(ValueError):
+class TrainingDataError(InputError):
     """A training data set is missing, malformed or yields no usable pair."""
 
 

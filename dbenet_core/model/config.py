@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from dbenet_core.errors import InputError
+
 Variant = Literal["dbenet", "fcgf"]
 VARIANTS = ("dbenet", "fcgf")
 
@@ -16,7 +18,7 @@ INDOOR_NEIGHBOR_LIMITS = [36, 36, 36, 37]
 OUTDOOR_NEIGHBOR_LIMITS = [24, 26, 27, 28]
 
 
-class ModelConfigError(ValueError):
+class ModelConfigError(InputError):
     """A model configuration that cannot describe a network (bad variant, sizes or limits)."""
 
 

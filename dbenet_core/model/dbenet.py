@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from dbenet_core.errors import InputError
 from dbenet_core.kpconv.errors import KPConvError
 from dbenet_core.kpconv.pyramid import build_pyramid
 from dbenet_core.kpconv.subsampling import check_points
@@ -27,7 +28,7 @@ FREEZE_STRATEGIES = {
 }
 
 
-class ModelInputError(ValueError):
+class ModelInputError(InputError):
     """A batch the network cannot take: no clouds, an empty cloud, wrong shape, non-finite points."""
 
 

@@ -1,5 +1,8 @@
 """The error type of the sparse-convolution engine."""
 
 
-class SparseTensorError(ValueError):
+from dbenet_core.errors import InputError
+
+
+class SparseTensorError(InputError):
     """Bad input to the sparse engine: empty or malformed tensors, wrong channels, stride mismatch."""

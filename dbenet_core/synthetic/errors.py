@@ -1,5 +1,8 @@
 """The exception type of the synthetic-data generator."""
 
 
-class SyntheticError(ValueError):
+from dbenet_core.errors import InputError
+
+
+class SyntheticError(InputError):
     """Invalid input to the synthetic-data generator (options, arrays, paths)."""

@@ -20,8 +20,10 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from dbenet_core.errors import InputError
 
-class LossError(ValueError):
+
+class LossError(InputError):
     """Inputs to a training loss are inconsistent (shapes, empty pair lists)."""
 
 

@@ -38,6 +38,7 @@ from dbenet_core.datasets.training_pairs import (
     positive_pairs,
     threedmatch_dataset,
 )
+from dbenet_core.errors import InputError
 from dbenet_core.matching import match_features
 from dbenet_core.metrics import feature_match_recall, inlier_ratio
 from dbenet_core.model import ModelConfig, build_model, prepare_batch
@@ -53,7 +54,7 @@ CHECKPOINT_FILE = "checkpoint.safetensors"
 FINAL_FILE = "model.safetensors"
 
 
-class TrainingError(ValueError):
+class TrainingError(InputError):
     """The training configuration is inconsistent or a resume is impossible."""
 
 

@@ -59,7 +59,8 @@ from dbenet_core.metrics import (
     kitti_success,
     relative_pose_error,
 )
-from dbenet_core.registration import Odometry, compute_features, register
+from dbenet_core.odometry import Odometry
+from dbenet_core.registration import compute_features, register
 from dbenet_core.synthetic import generate_drive
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from dbenet_core.geometry import invert_transform, skew, transform_points
-from dbenet_core.registration import OdometryStep, RegistrationResult
+from dbenet_core.odometry import OdometryStep
+from dbenet_core.registration import RegistrationResult
 from msg_tools.diagnostics import diagnostic_array
 from msg_tools.markers import correspondence_markers
 from msg_tools.messages import Flavour

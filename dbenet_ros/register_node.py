@@ -3,7 +3,7 @@
 Modes (parameter ``mode``):
 
 - ``sequential``: subscribes ``points``; registers each scan to the previous accepted scan through
-  :class:`dbenet_core.registration.Odometry` and publishes ``odometry`` (T_odom_sensor, the pose
+  :class:`dbenet_core.odometry.Odometry` and publishes ``odometry`` (T_odom_sensor, the pose
   of the clouds' frame; see ``base_frame``),
   ``pose`` (T_target_source of the last registration, in the previous scan's frame),
   ``correspondences``, optional ``aligned_points``, ``/diagnostics`` and ``/tf``.
@@ -41,7 +41,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from dbenet_core.checkpoints import CheckpointError
 from dbenet_core.errors import InputError
 from dbenet_core.features import DescriptorError, descriptor_model
-from dbenet_core.registration import Odometry, RegistrationError, register
+from dbenet_core.odometry import Odometry
+from dbenet_core.registration import RegistrationError, register
 from dbenet_ros.outputs import (
     ALIGNED_POINTS,
     CORRESPONDENCES,

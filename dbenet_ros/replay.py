@@ -7,7 +7,7 @@ Registration settings are the node's parameters (docs/ROS.md): from ``--params-f
 YAML), then ``--preset`` / ``--model`` / ``--descriptor``, then ``-p NAME:=VALUE`` (as ``ros2 run ... -p``).
 
 Reads a rosbag2 (sqlite3 / mcap) or ROS 1 bag through :mod:`msg_tools.bags`, registers every cloud
-of the topic (auto-selected when the bag has one) with :class:`dbenet_core.registration.Odometry`
+of the topic (auto-selected when the bag has one) with :class:`dbenet_core.odometry.Odometry`
 (the same code path as the live node, same output messages via :mod:`dbenet_ros.outputs`) and writes
 into DIR:
 
@@ -43,7 +43,8 @@ from dbenet_core.config import RegistrationConfig
 from dbenet_core.datasets.kitti import KittiError, read_calib, read_poses, velo_poses_from_camera
 from dbenet_core.errors import InputError
 from dbenet_core.features import DescriptorError
-from dbenet_core.registration import Odometry, RegistrationError
+from dbenet_core.odometry import Odometry
+from dbenet_core.registration import RegistrationError
 from dbenet_ros.outputs import DIAGNOSTICS, OutputBuilder, OutputOptions, step_status, step_values
 from dbenet_ros.params import DEFAULT_PRESET, NODE_PARAMETERS, ParameterError, check_node_values, registration_config
 from dbenet_ros.trajectory import (

@@ -36,7 +36,8 @@ from dbenet_core import matching
 from dbenet_core.matching import correspondences, match_features
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.ransac import distinct_samples, ransac, required_iterations, rigid_fit
-from dbenet_core.registration import Odometry, RegistrationError, compute_features, register
+from dbenet_core.odometry import Odometry
+from dbenet_core.registration import RegistrationError, compute_features, register
 
 VOXEL = 0.08
 

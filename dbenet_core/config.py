@@ -144,6 +144,14 @@ class GateConfig:
 
 
 @dataclass
+class OdometryConfig:
+    """Sequential odometry (:class:`dbenet_core.odometry.Odometry`): after
+    ``max_consecutive_rejections`` rejected scans in a row the next scan re-initialises it."""
+
+    max_consecutive_rejections: int = 5
+
+
+@dataclass
 class RegistrationConfig:
     """The whole pipeline: voxel -> descriptors -> matching -> RANSAC -> refinement -> gates."""
 

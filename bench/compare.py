@@ -60,7 +60,7 @@ from dbenet_core.metrics import (
     relative_pose_error,
 )
 from dbenet_core.odometry import Odometry
-from dbenet_core.registration import compute_features, register
+from dbenet_core.registration import compute_features, register, register_features
 from dbenet_core.synthetic import generate_drive
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -296,7 +296,7 @@ def seed_outcomes(source: np.ndarray, target: np.ndarray, config: RegistrationCo
     for seed in range(seeds):
         seeded = config.replace(match=dataclasses.replace(config.match, seed=seed),
                                 ransac=dataclasses.replace(config.ransac, seed=seed))
-        result = register(None, None, seeded, source_features=source_features, target_features=target_features)
+        result = register_features(source_features, target_features, seeded)
         successes += is_success(protocol, result.transformation, truth)[2]
         accepted += result.accepted
     return successes, accepted
@@ -542,7 +542,7 @@ def scaling_case(method: str, fraction: float, model: str, threads: int, seed: i
         before = peak_rss_mib()
         source_features = compute_features(source, config, "source")
         target_features = compute_features(target, config, "target")
-        result = register(None, None, config, source_features=source_features, target_features=target_features)
+        result = register_features(source_features, target_features, config)
         frame = sum(source_features.timings.values()) + result.timings["total"]
         target_seconds, keypoints = sum(target_features.timings.values()), len(source_features.keypoints)
     return {"method": method, "fraction": fraction, "input_points": len(source), "keypoints": int(keypoints),

@@ -12,6 +12,8 @@ _EXPORTS = {
     "RegistrationConfig": "dbenet_core.config",
     "preset": "dbenet_core.config",
     "register": "dbenet_core.registration",
+    "register_features": "dbenet_core.registration",
+    "Features": "dbenet_core.registration",
     "RegistrationResult": "dbenet_core.registration",
     "Odometry": "dbenet_core.odometry",
     "OdometryStep": "dbenet_core.odometry",

@@ -33,7 +33,7 @@ from dbenet_core.metrics import (
     threedmatch_rmse_squared,
 )
 from dbenet_core.matching import correspondences
-from dbenet_core.registration import Features, RegistrationResult, compute_features, register
+from dbenet_core.registration import Features, RegistrationResult, compute_features, register, register_features
 
 
 @dataclass
@@ -122,7 +122,7 @@ def evaluate_3dmatch(
                 if index not in features:
                     features[index] = compute_features(dataset.fragment(scene, index), config, f"{scene} cloud_bin_{index}")
             source, target = features[pair.j], features[pair.i]
-            result = register(None, None, config, source_features=source, target_features=target)
+            result = register_features(source, target, config)
             rotation_error, translation_error = transform_errors(result.transformation, pair.transformation)
             source_indices, target_indices = correspondences(source.descriptors, target.descriptors, one_way)
             scene_outcomes.append(

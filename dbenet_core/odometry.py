@@ -1,5 +1,5 @@
 """Sequential scan-to-scan odometry (like KISS-ICP's ``register_frame``) on top of
-:func:`dbenet_core.registration.register`.
+:func:`dbenet_core.registration.register_features`.
 
 Frames: ``pose`` is ``T_odom_base`` (the first scan's sensor frame is ``odom``); metres, seconds.
 """
@@ -12,7 +12,7 @@ import numpy as np
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.geometry import scale_motion
-from dbenet_core.registration import Features, RegistrationResult, compute_features, register
+from dbenet_core.registration import Features, RegistrationResult, compute_features, register_features
 
 
 @dataclass
@@ -74,7 +74,7 @@ class Odometry:
             prior = scale_motion(self._motion, elapsed / self._motion_seconds)
         else:
             prior = np.linalg.matrix_power(self._motion, self._rejections + 1)
-        result = register(None, None, self.config, source_features=features, target_features=self._reference, prior=prior)
+        result = register_features(features, self._reference, self.config, prior)
         if result.accepted:
             self.pose = self.pose @ result.transformation
             self.poses.append(self.pose.copy())

@@ -56,25 +56,41 @@ class Features:
 
 @dataclass
 class RegistrationResult:
-    """Outcome of :func:`register`; see the module docstring for what each figure measures."""
+    """Outcome of :func:`register` / :func:`register_features`; the module docstring says what
+    each figure measures.
+
+    ``source_keypoints`` ``[M, 3]`` and ``target_keypoints`` ``[N, 3]`` are every keypoint of each
+    cloud (metres, that cloud's own frame); ``correspondences`` ``[K, 2]`` int64 holds the matched
+    ``(source row, target row)`` pairs into them, as Open3D's ``correspondence_set``, and
+    ``inlier_mask`` ``[K]`` says which of them the final transform maps within the RANSAC distance.
+    """
 
     transformation: np.ndarray
     accepted: bool
     reason: str | None
     fitness: float
     inlier_rmse: float
-    num_correspondences: int
     num_inliers: int
     source_keypoints: np.ndarray
     target_keypoints: np.ndarray
+    correspondences: np.ndarray
     inlier_mask: np.ndarray
     covariance: np.ndarray
     timings: dict[str, float]
     ransac_iterations: int = 0
     ransac_converged: bool = False
 
+    @property
+    def num_correspondences(self) -> int:
+        """K, the number of matched keypoint pairs."""
+        return len(self.correspondences)
+
+    def matched_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The matched keypoints as two ``[K, 3]`` arrays: source (source frame) and target (target frame)."""
+        return self.source_keypoints[self.correspondences[:, 0]], self.target_keypoints[self.correspondences[:, 1]]
+
     def to_dict(self) -> dict[str, Any]:
-        """JSON-safe summary (lists and numbers; the correspondences are left out, their count is kept)."""
+        """JSON-safe summary (lists and numbers; keypoints and correspondences are left out, their count is kept)."""
         return {
             "transformation": self.transformation.tolist(),
             "accepted": self.accepted,
@@ -129,38 +145,51 @@ def compute_features(points: np.ndarray, config: RegistrationConfig, role: str =
 
 
 def register(
-    source: np.ndarray | None,
-    target: np.ndarray | None,
-    config: RegistrationConfig,
-    *,
-    source_features: Features | None = None,
-    target_features: Features | None = None,
-    prior: np.ndarray | None = None,
+    source: np.ndarray, target: np.ndarray, config: RegistrationConfig, prior: np.ndarray | None = None
 ) -> RegistrationResult:
-    """Estimate ``T_target_source`` between two ``[N, 3]`` clouds (metres, own frames).
+    """Estimate ``T_target_source`` between two ``[N, 3]`` clouds (metres, own frames): describe
+    both with :func:`compute_features`, then :func:`register_features`. ``prior`` (4x4
+    ``T_target_source``) is an extra ICP initial guess and the reference of the jump gates.
+    Unusable input raises :class:`RegistrationError`; a failed estimate returns ``accepted=False``
+    with ``reason``."""
+    started = time.perf_counter()
+    source_features = compute_features(source, config, "source")
+    described = time.perf_counter()
+    target_features = compute_features(target, config, "target")
+    timings = {"features_source": described - started, "features_target": time.perf_counter() - described}
+    result = register_features(source_features, target_features, config, prior)
+    result.timings = {**timings, **result.timings, "total": time.perf_counter() - started}
+    return result
 
-    Precomputed ``source_features`` / ``target_features`` are used instead of describing the
-    clouds again (the cloud may then be None). ``prior`` (4x4 ``T_target_source``) is an extra ICP
-    initial guess and the reference of the jump gates. Unusable input raises
-    :class:`RegistrationError`; a failed estimate returns ``accepted=False`` with ``reason``.
-    """
+
+def register_features(
+    source_features: Features, target_features: Features, config: RegistrationConfig, prior: np.ndarray | None = None
+) -> RegistrationResult:
+    """Estimate ``T_target_source`` from the :class:`Features` of two clouds (e.g. a scan described
+    once and reused): match, RANSAC, optional ICP refinement, gates. ``prior`` (4x4
+    ``T_target_source``) is an extra ICP initial guess and the reference of the jump gates
+    (identity when None). A failed estimate returns ``accepted=False`` with ``reason``."""
     started = time.perf_counter()
     set_torch_threads(config.descriptor.threads)
     timings: dict[str, float] = {}
-    source_features = _features_of(source, source_features, config, "source", timings)
-    target_features = _features_of(target, target_features, config, "target", timings)
+    source_keypoints, target_keypoints = source_features.keypoints, target_features.keypoints
 
     stage = time.perf_counter()
     source_indices, target_indices = correspondences(source_features.descriptors, target_features.descriptors, config.match)
-    source_matched = source_features.keypoints[source_indices]
-    target_matched = target_features.keypoints[target_indices]
+    pairs = np.stack([source_indices, target_indices], axis=1).astype(np.int64).reshape(-1, 2)
+    source_matched, target_matched = source_keypoints[pairs[:, 0]], target_keypoints[pairs[:, 1]]
     timings["matching"] = time.perf_counter() - stage
 
     fallback = np.eye(4) if prior is None else np.asarray(prior, dtype=np.float64)
-    if len(source_indices) < config.ransac.ransac_n:
-        return _unestimated(
-            source_matched, target_matched, fallback, timings, started,
-            f"matching: {len(source_indices)} correspondences, RANSAC needs at least {config.ransac.ransac_n}",
+    if len(pairs) < config.ransac.ransac_n:
+        timings.update(ransac=0.0, refine=0.0, total=time.perf_counter() - started)
+        return RegistrationResult(
+            transformation=fallback, accepted=False,
+            reason=f"matching: {len(pairs)} correspondences, RANSAC needs at least {config.ransac.ransac_n}",
+            fitness=0.0, inlier_rmse=0.0, num_inliers=0,
+            source_keypoints=source_keypoints, target_keypoints=target_keypoints, correspondences=pairs,
+            inlier_mask=np.zeros(len(pairs), dtype=bool),
+            covariance=covariance_from_information(np.zeros((6, 6)), 0.0, 0), timings=timings,
         )
 
     stage = time.perf_counter()
@@ -170,14 +199,14 @@ def register(
     stage = time.perf_counter()
     if config.refine.method == "point_to_plane":
         guesses = [estimate.transformation] + ([fallback] if prior is not None else [])
-        refined = refine_point_to_plane(source_features.keypoints, target_features.keypoints, guesses, config)
+        refined = refine_point_to_plane(source_keypoints, target_keypoints, guesses, config)
         transformation, fitness, rmse = refined.transformation, refined.fitness, refined.inlier_rmse
         mask = inlier_mask(source_matched, target_matched, transformation, config.ransac_distance)
-        information, constraining = refined.information, int(refined.fitness * len(source_features.keypoints))
+        information, constraining = refined.information, int(refined.fitness * len(source_keypoints))
         sigma = rmse
     else:
         transformation, mask = estimate.transformation, estimate.inlier_mask
-        fitness, rmse = evaluate(source_features.keypoints, target_features.keypoints, transformation, config.ransac_distance)
+        fitness, rmse = evaluate(source_keypoints, target_keypoints, transformation, config.ransac_distance)
         information, constraining = point_to_point_information(target_matched[mask]), int(mask.sum())
         sigma = root_mean_square(residuals(source_matched[mask], target_matched[mask], transformation))
     timings["refine"] = time.perf_counter() - stage
@@ -191,10 +220,10 @@ def register(
         reason=reason,
         fitness=fitness,
         inlier_rmse=rmse,
-        num_correspondences=len(source_indices),
         num_inliers=num_inliers,
-        source_keypoints=source_matched,
-        target_keypoints=target_matched,
+        source_keypoints=source_keypoints,
+        target_keypoints=target_keypoints,
+        correspondences=pairs,
         inlier_mask=mask,
         covariance=covariance_from_information(information, sigma, constraining),
         timings=timings,
@@ -202,35 +231,3 @@ def register(
         ransac_converged=estimate.converged,
     )
 
-
-def _features_of(
-    points: np.ndarray | None, features: Features | None, config: RegistrationConfig, role: str, timings: dict[str, float]
-) -> Features:
-    started = time.perf_counter()
-    if features is None:
-        if points is None:
-            raise RegistrationError(f"{role}: neither points nor precomputed features were given")
-        features = compute_features(points, config, role)
-    timings[f"features_{role}"] = time.perf_counter() - started
-    return features
-
-
-def _unestimated(
-    source_matched: np.ndarray, target_matched: np.ndarray, transformation: np.ndarray,
-    timings: dict[str, float], started: float, reason: str,
-) -> RegistrationResult:
-    timings.update(ransac=0.0, refine=0.0, total=time.perf_counter() - started)
-    return RegistrationResult(
-        transformation=transformation,
-        accepted=False,
-        reason=reason,
-        fitness=0.0,
-        inlier_rmse=0.0,
-        num_correspondences=len(source_matched),
-        num_inliers=0,
-        source_keypoints=source_matched,
-        target_keypoints=target_matched,
-        inlier_mask=np.zeros(len(source_matched), dtype=bool),
-        covariance=covariance_from_information(np.zeros((6, 6)), 0.0, 0),
-        timings=timings,
-    )

@@ -123,8 +123,9 @@ class OutputBuilder:
         messages = {POSE: pose_with_covariance_stamped(
             T, result.covariance, stamp_ns=stamp_ns, frame_id=target_frame, flavour=flavour)}
         if options.markers:
+            source_matched, target_matched = result.matched_points()
             messages[CORRESPONDENCES] = correspondence_markers(
-                transform_points(result.source_keypoints, T), result.target_keypoints, result.inlier_mask,
+                transform_points(source_matched, T), target_matched, result.inlier_mask,
                 stamp_ns=target_stamp_ns, frame_id=target_frame, max_markers=options.max_markers, flavour=flavour)
         if options.aligned:
             messages[ALIGNED_POINTS] = encode_pointcloud2(

@@ -37,7 +37,7 @@ from dbenet_core.matching import correspondences, match_features
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.ransac import distinct_samples, ransac, required_iterations, rigid_fit
 from dbenet_core.odometry import Odometry
-from dbenet_core.registration import RegistrationError, compute_features, register
+from dbenet_core.registration import RegistrationError, compute_features, register, register_features
 
 VOXEL = 0.08
 
@@ -363,46 +363,51 @@ def test_gates_name_the_failing_gate():
 
 # ---- register() --------------------------------------------------------------------------------
 
-def test_register_recovers_a_known_motion(terrain_features):
-    result = register(None, None, fpfh_config(), source_features=terrain_features[0], target_features=terrain_features[1])
+def test_register_features_recovers_a_known_motion(terrain_features):
+    source_features, target_features = terrain_features
+    result = register_features(source_features, target_features, fpfh_config())
     rotation_error, translation_error = transform_errors(result.transformation, KNOWN_MOTION)
     assert result.accepted and result.reason is None
     assert rotation_error < 3.0 and translation_error < 0.1
     assert result.num_inliers == int(result.inlier_mask.sum()) >= 30
-    assert result.source_keypoints.shape == result.target_keypoints.shape == (result.num_correspondences, 3)
-    moved = transform_points(result.source_keypoints[result.inlier_mask], result.transformation)
-    assert np.all(np.linalg.norm(moved - result.target_keypoints[result.inlier_mask], axis=1) <= 1.5 * VOXEL + 1e-6)
+    assert result.source_keypoints is source_features.keypoints and result.target_keypoints is target_features.keypoints
+    pairs = result.correspondences
+    assert pairs.dtype == np.int64 and pairs.shape == (result.num_correspondences, 2) == (len(result.inlier_mask), 2)
+    assert pairs[:, 0].max() < len(source_features.keypoints) and pairs[:, 1].max() < len(target_features.keypoints)
+    assert len(np.unique(pairs[:, 0])) == len(pairs), "mutual matching: each source keypoint at most once"
+    source_matched, target_matched = result.matched_points()
+    moved = transform_points(source_matched[result.inlier_mask], result.transformation)
+    assert np.all(np.linalg.norm(moved - target_matched[result.inlier_mask], axis=1) <= 1.5 * VOXEL + 1e-6)
     assert 0.3 < result.fitness <= 1.0 and 0.0 < result.inlier_rmse < 1.5 * VOXEL
     assert np.allclose(result.covariance, result.covariance.T) and np.all(np.linalg.eigvalsh(result.covariance) > 0)
-    assert set(result.timings) >= {"features_source", "features_target", "matching", "ransac", "refine", "total"}
+    assert set(result.timings) >= {"matching", "ransac", "refine", "total"}
     summary = result.to_dict()
     assert summary["accepted"] is True and np.allclose(summary["transformation"], result.transformation)
 
 
 def test_register_is_deterministic_with_a_fixed_seed_and_reuses_features(terrain_pair, terrain_features):
     first = register(*terrain_pair, fpfh_config())
-    second = register(None, None, fpfh_config(), source_features=terrain_features[0], target_features=terrain_features[1])
+    second = register_features(*terrain_features, fpfh_config())
     assert np.array_equal(first.transformation, second.transformation)
-    assert first.num_inliers == second.num_inliers and first.num_correspondences == second.num_correspondences
+    assert np.array_equal(first.correspondences, second.correspondences) and first.num_inliers == second.num_inliers
+    assert set(first.timings) >= {"features_source", "features_target", "matching", "ransac", "refine", "total"}
+    assert first.timings["total"] >= first.timings["features_source"] + first.timings["features_target"]
 
 
 def test_refinement_starts_from_the_prior_and_uses_icp_information(terrain_features):
     source_features, target_features = terrain_features
-    refined = register(
-        None, None, fpfh_config(refine=RefineConfig(method="point_to_plane")),
-        source_features=source_features, target_features=target_features, prior=KNOWN_MOTION,
+    refined = register_features(
+        source_features, target_features, fpfh_config(refine=RefineConfig(method="point_to_plane")), prior=KNOWN_MOTION
     )
     rotation_error, translation_error = transform_errors(refined.transformation, KNOWN_MOTION)
     assert refined.accepted and rotation_error < 0.5 and translation_error < 0.01
-    unrefined = register(None, None, fpfh_config(), source_features=source_features, target_features=target_features)
+    unrefined = register_features(source_features, target_features, fpfh_config())
     assert np.trace(refined.covariance[:3, :3]) < np.trace(unrefined.covariance[:3, :3])
 
 
 def test_gate_rejection_is_reported_with_reason(terrain_features):
     source_features, target_features = terrain_features
-    result = register(
-        None, None, fpfh_config(gates=GateConfig(max_translation=0.1)), source_features=source_features, target_features=target_features
-    )
+    result = register_features(source_features, target_features, fpfh_config(gates=GateConfig(max_translation=0.1)))
     assert not result.accepted and result.reason.startswith("gate max_translation")
 
 
@@ -505,13 +510,13 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
     np.testing.assert_allclose(np.linalg.norm(features.descriptors, axis=1), 1.0, atol=1e-4)
     moved_points = transform_points(small, invert_transform(KNOWN_MOTION))
     moved = compute_features(moved_points, config)
-    result = register(None, None, config, source_features=moved, target_features=features)
+    result = register_features(moved, features, config)
     assert result.num_correspondences > 0
-    assert _rows_within(result.source_keypoints, moved.keypoints) and _rows_within(result.target_keypoints, features.keypoints)
+    assert _rows_within(result.matched_points()[0], moved.keypoints) and _rows_within(result.matched_points()[1], features.keypoints)
     rotation = result.transformation[:3, :3]
     np.testing.assert_allclose(rotation.T @ rotation, np.eye(3), atol=1e-6)
     assert np.linalg.det(rotation) == pytest.approx(1.0) and np.array_equal(result.transformation[3], [0, 0, 0, 1])
-    assert {"features_source", "features_target", "matching", "total"} <= set(result.timings)
+    assert {"matching", "ransac", "total"} <= set(result.timings)
 
     threads = torch.get_num_threads()
     try:

@@ -3,7 +3,7 @@
 For every pair and descriptor (``dbenet`` with the given checkpoint, ``fpfh``) the same pipeline
 runs: :func:`dbenet_core.registration.compute_features` on both clouds, mutual nearest-neighbour
 matching, the inlier ratio of the matches under the ground truth (IR; a pair counts for FMR when
-IR > 5 %), then :func:`dbenet_core.registration.register` (RANSAC) and its rotation / translation
+IR > 5 %), then :func:`dbenet_core.registration.register_features` (RANSAC) and its rotation / translation
 errors. Real pairs come from ``../shared/data`` (3DMatch pairs for ``indoor``, the KITTI pair for
 ``outdoor``); held-out synthetic pairs from a training-layout folder (epoch-0 crops).
 
@@ -30,7 +30,7 @@ from dbenet_core.geometry import transform_errors
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.matching import match_features
 from dbenet_core.metrics import FMR_INLIER_RATIO, inlier_ratio
-from dbenet_core.registration import compute_features, register
+from dbenet_core.registration import compute_features, register_features
 
 REAL_PAIRS = {
     "indoor": [
@@ -72,7 +72,7 @@ def evaluate_pair(name: str, source: np.ndarray, target: np.ndarray, T_target_so
     rows, cols = match_features(source_features.descriptors, target_features.descriptors, mutual=True)
     ratio = inlier_ratio(source_features.keypoints[rows], target_features.keypoints[cols], T_target_source,
                          INLIER_DISTANCE[setting])
-    result = register(None, None, config, source_features=source_features, target_features=target_features)
+    result = register_features(source_features, target_features, config)
     rotation_error, translation_error = transform_errors(result.transformation, T_target_source)
     max_rotation, max_translation = SUCCESS_LIMITS[setting]
     return PairEvaluation(name, label or descriptor, ratio, ratio > FMR_INLIER_RATIO, rotation_error, translation_error,

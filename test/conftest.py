@@ -12,7 +12,7 @@ import pytest
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The real third-party data folder ../shared/data; skips the test when it is absent."""
     root = Path(os.environ.get("DBENET_SHARED_DATA", SHARED_DATA))

@@ -1,0 +1,87 @@
+"""The shipped DBENet weights (dbenet_core/model/weights) on real pairs: floors on the inlier ratio,
+ceilings on the rotation / translation error, with each pair's preset and RANSAC only (no ICP).
+
+The limits below were measured with ``scripts/measure_shipped_weights.py`` (2026-12-17 on 2 CPU cores,
+seed 0; indoor.safetensors sha256 45fdc35e9580a088... of commit 9e6668e, outdoor.safetensors
+3f13fb2b629958a9... of 2c57ac6) and set with a margin of 2-3x. When the weights change, run
+that script, put the new figures here with the date and the commit, and say them in the commit
+message. The figures each pair measured (IR, RE deg, TE m; untrained = a random-init network of
+the same configuration, ``--untrained``):
+
+    pair                  shipped                  untrained
+    geotransformer_demo   0.0505  3.96  0.019      0.0155  18.6   0.84
+    redkitchen_5_to_0     0.0589  3.70  0.061      0.0110  17.3   1.33
+    kitti_1_to_0          0.4032  0.196 0.069      0.1285   4.02  0.97
+    hilti_21_to_20        0.0793  14.0  0.36       0.0573  14.0   0.36   (both: RANSAC fails, identity)
+    hilti_25_to_24        0.0519  15.2  2.04       0.0447  15.2   2.04
+    hilti_29_to_28        0.0987  5.51  1.07       0.0324  20.0   2.13
+
+RANSAC seeds 1-4 gave 0.75-3.9 deg / 2-5 cm (geotransformer), 1.3-10.5 deg / 5-46 cm (redkitchen:
+seeds 1 and 2 fail) and 0.09-0.31 deg / 3-13 cm (KITTI); the test uses the presets' seed 0.
+
+Untrained weights fail all four non-xfail tests (IR 0.0155 / 0.0110 / 0.1285 / Hilti mean 0.045 under
+floors 0.025 / 0.029 / 0.20 / 0.06). Run another checkpoint under these tests the same way:
+``DBENET_TEST_MODEL_INDOOR=path.safetensors DBENET_TEST_MODEL_OUTDOOR=path.safetensors pytest test/test_shipped_weights.py``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shipped_weights_pairs import PAIRS, FeatureCache, measure
+
+# pair -> (inlier ratio floor, rotation error ceiling deg, translation error ceiling m)
+LIMITS = {
+    "geotransformer_demo": (0.025, 8.0, 0.06),
+    "redkitchen_5_to_0": (0.029, 8.0, 0.15),
+    "kitti_1_to_0": (0.20, 0.5, 0.15),
+}
+# The shipped outdoor model does not register the Hilti keyframes without ICP (RANSAC keeps the
+# identity; FPFH with the same settings reaches 0.74-0.91 deg / 11-14 cm on them); its inlier ratio
+# is still above an untrained network's (mean 0.077 against 0.045).
+HILTI_MEAN_INLIER_RATIO_FLOOR = 0.06
+# What "registered" means for the Hilti pairs until ceilings are measured (xfail until then).
+HILTI_SUCCESS = (5.0, 0.5)
+
+PAIR_BY_NAME = {pair.name: pair for pair in PAIRS}
+HILTI_PAIRS = [pair.name for pair in PAIRS if pair.name.startswith("hilti_")]
+
+
+@pytest.fixture(scope="module")
+def figures(shared_data):
+    """The figures of each pair, measured once per module with each cloud described once (about 15 s on 2 cores)."""
+    cache = FeatureCache(shared_data)
+    measured = {}
+
+    def of(name: str):
+        if name not in measured:
+            measured[name] = measure(PAIR_BY_NAME[name], cache)
+        return measured[name]
+
+    return of
+
+
+@pytest.mark.parametrize("name", sorted(LIMITS))
+def test_shipped_weights_register_the_real_pair_within_the_measured_limits(figures, name):
+    floor, max_rotation_deg, max_translation = LIMITS[name]
+    got = figures(name)
+    summary = (f"{name} with {got.model}: IR {got.inlier_ratio:.4f} (floor {floor}), RE {got.rotation_error_deg:.2f} "
+               f"deg (ceiling {max_rotation_deg}), TE {got.translation_error_m:.3f} m (ceiling {max_translation})")
+    assert got.inlier_ratio >= floor, summary
+    assert got.rotation_error_deg <= max_rotation_deg, summary
+    assert got.translation_error_m <= max_translation, summary
+
+
+def test_shipped_outdoor_weights_match_hilti_keyframes_better_than_chance(figures):
+    ratios = [figures(name).inlier_ratio for name in HILTI_PAIRS]
+    assert np.mean(ratios) >= HILTI_MEAN_INLIER_RATIO_FLOOR, f"Hilti IR {np.round(ratios, 4).tolist()}"
+
+
+@pytest.mark.xfail(strict=True, reason="the shipped outdoor model does not register the Hilti keyframes without "
+                   "ICP yet; when this passes, measure the ceilings (scripts/measure_shipped_weights.py) and move "
+                   "the pairs into LIMITS")
+@pytest.mark.parametrize("name", HILTI_PAIRS)
+def test_shipped_outdoor_weights_register_hilti_keyframes(figures, name):
+    got = figures(name)
+    assert got.rotation_error_deg <= HILTI_SUCCESS[0] and got.translation_error_m <= HILTI_SUCCESS[1]

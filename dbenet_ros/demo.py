@@ -2,8 +2,10 @@
 
 1. generate a synthetic street drive (:func:`dbenet_core.synthetic.generate_drive`), write it in
    the KITTI layout and convert it to a rosbag2 with kitti2bag;
-2. start ``register_node`` as its own process (real DDS, preset outdoor, ``use_sim_time``), with
-   the DBENet descriptor when the shipped ``outdoor`` weights load, else FPFH (it says which);
+2. start ``register_node`` as its own process (real DDS, preset outdoor, ``use_sim_time``) with
+   the DBENet descriptor and the shipped ``outdoor`` weights (``--descriptor fpfh`` runs FPFH
+   instead); when the shipped weights do not load the demo stops at once with exit status 1 and
+   says why, rather than falling back to another descriptor;
 3. play the bag into it with play_bag (with /clock), paced by the node's /diagnostics (one per
    processed scan) so that no scan is dropped, or in real time with ``--realtime`` (the
    latest-wins queue then drops what the node cannot keep up with); record odometry and diagnostics;
@@ -12,7 +14,7 @@
 5. register the shared real 3DMatch pair (../shared/data) with the ``dbenet register`` CLI when
    that folder exists, and print its rotation / translation errors.
 
-    python -m dbenet_ros.demo [--out DIR] [--scans N] [--realtime] [--rate R] [--seed S]
+    python -m dbenet_ros.demo [--out DIR] [--scans N] [--realtime] [--rate R] [--seed S] [--descriptor dbenet|fpfh]
 """
 
 from __future__ import annotations
@@ -38,15 +40,18 @@ NODE_START_TIMEOUT_S = 120.0
 DRAIN_TIMEOUT_S = 120.0
 
 
-def shipped_descriptor(model: str) -> tuple[str, str]:
-    """("dbenet", why) when the shipped ``model`` weights load, else ("fpfh", why not)."""
+def weights_problem(descriptor: str, model: str) -> str | None:
+    """Why the ``dbenet`` descriptor cannot run with the shipped ``model`` weights, or None when
+    they load (or the descriptor is not ``dbenet``)."""
     from dbenet_core.checkpoints import CheckpointError, load_model
 
+    if descriptor != "dbenet":
+        return None
     try:
         load_model(model)
     except (CheckpointError, OSError, ImportError) as err:
-        return "fpfh", f"the shipped '{model}' DBENet weights do not load ({err})"
-    return "dbenet", f"the shipped '{model}' DBENet weights load"
+        return f"the shipped '{model}' DBENet weights are unusable: {err}"
+    return None
 
 
 def make_drive_bag(out_dir: Path, num_scans: int, seed: int) -> tuple[Path, np.ndarray, np.ndarray]:
@@ -169,14 +174,15 @@ def summarise(recorded: dict[str, Any], stamps_ns: np.ndarray, truth: np.ndarray
     return metrics
 
 
-def register_threedmatch_pair(pair_dir: Path) -> dict[str, Any] | None:
-    """``dbenet register`` on the shared 3DMatch pair; its JSON result plus RE (deg) / TE (m) vs gt.npy."""
+def register_threedmatch_pair(pair_dir: Path, descriptor: str) -> dict[str, Any] | None:
+    """``dbenet register`` on the shared 3DMatch pair (None when it is absent); its JSON result plus
+    RE (deg) / TE (m) vs gt.npy. Raises :class:`~dbenet_core.errors.DbenetError` when the command produced no result."""
+    from dbenet_core.errors import DbenetError
     from dbenet_core.geometry import transform_errors
 
     if not (pair_dir / "src.npy").is_file():
         return None
-    descriptor, why = shipped_descriptor("indoor")
-    print(f"demo: 3DMatch pair with descriptor {descriptor}: {why}")
+    print(f"demo: 3DMatch pair with descriptor {descriptor}" + (" (shipped 'indoor' weights)" if descriptor == "dbenet" else ""))
     executable = shutil.which("dbenet")
     command = [executable] if executable else [sys.executable, "-m", "dbenet_core.cli"]
     completed = subprocess.run(
@@ -184,8 +190,7 @@ def register_threedmatch_pair(pair_dir: Path) -> dict[str, Any] | None:
          "--descriptor", descriptor, "--json"], cwd=REPO, capture_output=True, text=True, timeout=300,
     )
     if not completed.stdout.strip():
-        print(f"demo: dbenet register failed ({completed.returncode}): {completed.stderr.strip()}", file=sys.stderr)
-        return None
+        raise DbenetError(f"dbenet register failed on the 3DMatch pair (exit {completed.returncode}): {completed.stderr.strip()}")
     result = json.loads(completed.stdout)
     rotation_error, translation_error = transform_errors(np.array(result["transformation"]), np.load(pair_dir / "gt.npy"))
     return {"descriptor": descriptor, "accepted": result["accepted"], "rotation_error_deg": rotation_error,
@@ -200,19 +205,31 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--realtime", action="store_true", help="play at --rate without waiting for the node")
     parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor of the bag")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic drive")
+    parser.add_argument("--descriptor", choices=("dbenet", "fpfh"), default="dbenet",
+                        help="descriptor of the node and of the 3DMatch pair (default dbenet, the shipped weights)")
     return parser
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Run the demo; returns 0 when the node produced an odometry, 1 otherwise."""
+    """Run the demo; returns 0 when the node produced an odometry, 1 otherwise or when a step
+    could not run (unusable shipped weights, a failed registration of the 3DMatch pair)."""
+    from dbenet_core.errors import DbenetError
+
     options = _parser().parse_args(args)
     started = time.monotonic()
+    descriptor = options.descriptor
+    problems = [problem for problem in (weights_problem(descriptor, "outdoor"), weights_problem(descriptor, "indoor"))
+                if problem]
+    if problems:
+        print(f"demo: error: {'; '.join(problems)}. Restore or retrain the weights (docs/MODELS.md), "
+              "or run the demo with --descriptor fpfh.", file=sys.stderr)
+        return 1
     out_dir = options.out
     out_dir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    descriptor, why = shipped_descriptor("outdoor")
-    print(f"demo: descriptor {descriptor}: {why}; ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}")
+    print(f"demo: descriptor {descriptor}" + (" (shipped 'outdoor' weights)" if descriptor == "dbenet" else "")
+          + f"; ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}")
     bag, stamps_ns, truth = make_drive_bag(out_dir, options.scans, options.seed)
     recorded = run_live(bag, stamps_ns, descriptor, options.rate, not options.realtime, out_dir)
     metrics = summarise(recorded, stamps_ns, truth, out_dir, descriptor)
@@ -224,7 +241,11 @@ def main(args: Sequence[str] | None = None) -> int:
     latency = metrics["latency"]
     print(f"demo: latency p50 {latency['p50_ms']:.0f} ms, p95 {latency['p95_ms']:.0f} ms, max {latency['max_ms']:.0f} ms")
     print(f"demo: wrote {out_dir / 'trajectory.png'} and trajectory_tum.txt; metrics.json follows")
-    pair = register_threedmatch_pair(THREEDMATCH_PAIR)
+    try:
+        pair = register_threedmatch_pair(THREEDMATCH_PAIR, descriptor)
+    except DbenetError as error:
+        print(f"demo: error: {error}", file=sys.stderr)
+        return 1
     if pair is not None:
         print(f"demo: 3DMatch pair ({pair['descriptor']}): {'accepted' if pair['accepted'] else 'rejected'}, "
               f"RE {pair['rotation_error_deg']:.2f} deg, TE {pair['translation_error_m']:.3f} m, "

@@ -123,8 +123,8 @@ def check_gates(
     num_inliers: int, fitness: float, inlier_rmse: float, transformation: np.ndarray, prior: np.ndarray | None, config: RegistrationConfig
 ) -> str | None:
     """The first acceptance gate the estimate fails, as a message naming the gate, or None when it
-    passes all: min inliers, min fitness, max inlier RMSE (m), max jump (m, deg) relative to the
-    prior (identity when no prior). A non-finite estimate fails first."""
+    passes all: min inliers, min fitness, max inlier RMSE (m), and with a prior the max jump (m, deg)
+    relative to it (without one the jump gates do not apply). A non-finite estimate fails first."""
     gates = config.gates
     if not (np.isfinite(fitness) and np.isfinite(inlier_rmse) and np.isfinite(transformation).all()):
         return "gate finite: the estimate holds NaN or infinite values"
@@ -134,8 +134,9 @@ def check_gates(
         return f"gate min_fitness: fitness {fitness:.3f} < {gates.min_fitness}"
     if inlier_rmse > config.max_inlier_rmse:
         return f"gate max_inlier_rmse: inlier RMSE {inlier_rmse:.4f} m > {config.max_inlier_rmse:.4f} m"
-    reference = np.eye(4) if prior is None else prior
-    rotation_jump, translation_jump = motion_magnitude(invert_transform(reference) @ transformation)
+    if prior is None:  # no prior, nothing to jump from: a pair is as far apart as it is
+        return None
+    rotation_jump, translation_jump = motion_magnitude(invert_transform(prior) @ transformation)
     if translation_jump > gates.max_translation:
         return f"gate max_translation: {translation_jump:.3f} m from the prior > {gates.max_translation} m"
     if rotation_jump > gates.max_rotation_deg:

@@ -79,7 +79,10 @@ def descriptor_model(config: RegistrationConfig):
 
 def set_torch_threads(threads: int | None) -> None:
     """Set torch's intra-op thread count (process-wide) when ``threads`` (>= 1, validated by
-    :class:`~dbenet_core.config.DescriptorConfig`) is given and differs; None leaves it."""
+    :class:`~dbenet_core.config.DescriptorConfig`) is given and differs; None leaves it.
+
+    Call it once where the process starts, before starting threads that use torch: a thread takes
+    the setting at its first torch call and keeps it (a later change reaches only the caller)."""
     import torch
 
     if threads is not None and threads != torch.get_num_threads():

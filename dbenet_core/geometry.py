@@ -37,6 +37,24 @@ def skew(vector: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def adjoint(transform: np.ndarray) -> np.ndarray:
+    """6x6 adjoint of ``T_a_b`` in (x, y, z, roll, pitch, yaw) order: it maps a small motion
+    (translation, then rotation vector) applied on the left in frame ``b`` to the same motion in
+    frame ``a`` (``T_a_b Exp(d) = Exp(Ad d) T_a_b``); a covariance ``C`` in ``b`` is ``Ad C Ad^T`` in ``a``."""
+    rotation, translation = transform[:3, :3], transform[:3, 3]
+    result = np.zeros((6, 6))
+    result[:3, :3] = result[3:, 3:] = rotation
+    result[:3, 3:] = skew(translation) @ rotation
+    return result
+
+
+def transform_from_xyz_rpy(values) -> np.ndarray:
+    """4x4 transform from ``(x, y, z, roll, pitch, yaw)``: metres, and radians about the fixed axes
+    X, then Y, then Z (``R = Rz(yaw) Ry(pitch) Rx(roll)``, as URDF ``rpy`` and tf2 write it)."""
+    x, y, z, roll, pitch, yaw = (float(value) for value in values)
+    return make_transform(Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix(), (x, y, z))
+
+
 def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
     """The rotation (orthonormal, det +1) nearest a 3x3 ``matrix`` in the Frobenius norm (SVD projection)."""
     left, _, right = np.linalg.svd(matrix)

@@ -34,7 +34,7 @@ from dbenet_core.estimation import (
     residuals,
     root_mean_square,
 )
-from dbenet_core.features import describe, set_torch_threads
+from dbenet_core.features import describe
 from dbenet_core.geometry import crop_range, random_sample_indices
 from dbenet_core.matching import correspondences
 from dbenet_core.ransac import ransac
@@ -125,7 +125,6 @@ def compute_features(points: np.ndarray, config: RegistrationConfig, role: str =
     (metres, own frame). Raises :class:`RegistrationError` when the input is unusable or fewer
     keypoints remain than RANSAC samples (``ransac_n``)."""
     points = validate_points(points, role)
-    set_torch_threads(config.descriptor.threads)
     started = time.perf_counter()
     voxel = config.voxel
     kept = crop_range(points, voxel.min_range, voxel.max_range)
@@ -170,7 +169,6 @@ def register_features(
     ``T_target_source``) is an extra ICP initial guess and the reference of the jump gates
     (identity when None). A failed estimate returns ``accepted=False`` with ``reason``."""
     started = time.perf_counter()
-    set_torch_threads(config.descriptor.threads)
     timings: dict[str, float] = {}
     source_keypoints, target_keypoints = source_features.keypoints, target_features.keypoints
 

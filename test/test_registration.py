@@ -353,10 +353,11 @@ def test_gates_name_the_failing_gate():
     assert "min_inliers" in check_gates(5, 0.5, 0.01, step, None, config)
     assert "min_fitness" in check_gates(50, 0.1, 0.01, step, None, config)
     assert "max_inlier_rmse" in check_gates(50, 0.5, 1.0, step, None, config)
-    assert "max_translation" in check_gates(50, 0.5, 0.01, step @ step, None, config)
+    assert "max_translation" in check_gates(50, 0.5, 0.01, step @ step, np.eye(4), config)
     assert check_gates(50, 0.5, 0.01, step @ step, step, config) is None
     turn = make_transform(Rotation.from_euler("z", 15, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
-    assert "max_rotation_deg" in check_gates(50, 0.5, 0.01, turn, None, config)
+    assert "max_rotation_deg" in check_gates(50, 0.5, 0.01, turn, np.eye(4), config)
+    assert check_gates(50, 0.5, 0.01, turn @ step @ step, None, config) is None, "no prior: no jump gates"
     assert "finite" in check_gates(50, np.nan, 0.01, step, None, config)
     assert "finite" in check_gates(50, 0.5, 0.01, np.full((4, 4), np.nan), None, config)
 
@@ -407,8 +408,10 @@ def test_refinement_starts_from_the_prior_and_uses_icp_information(terrain_featu
 
 def test_gate_rejection_is_reported_with_reason(terrain_features):
     source_features, target_features = terrain_features
-    result = register_features(source_features, target_features, fpfh_config(gates=GateConfig(max_translation=0.1)))
+    config = fpfh_config(gates=GateConfig(max_translation=0.1))
+    result = register_features(source_features, target_features, config, np.eye(4))
     assert not result.accepted and result.reason.startswith("gate max_translation")
+    assert register_features(source_features, target_features, config).accepted, "no prior: no jump gates"
 
 
 @pytest.mark.parametrize(
@@ -523,13 +526,11 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
         single = config.replace(descriptor=dataclasses.replace(config.descriptor, threads=1))
         torch.set_num_threads(2)
         np.testing.assert_allclose(compute_features(small, single).descriptors, features.descriptors, atol=1e-5)
-        assert torch.get_num_threads() == 1
         with pytest.raises(ValueError, match="at least 1"):
             dataclasses.replace(config.descriptor, threads=0)
-        torch.set_num_threads(2)
         fpfh_single = fpfh_config().replace(descriptor=dataclasses.replace(fpfh_config().descriptor, threads=1))
         register(small, moved_points, fpfh_single)
-        assert torch.get_num_threads() == 1, "threads covers FPFH runs too (matching is torch)"
+        assert torch.get_num_threads() == 2, "the library leaves torch's process-wide setting to the entry point"
     finally:
         torch.set_num_threads(threads)
 

@@ -2,7 +2,9 @@
 
 Messages are deserialised with the bag's embedded definitions, falling back to the ROS 2 Jazzy
 typestore. Point clouds are reported with their *header* stamps (the pipeline's time), bag
-receive times only where stated. Every failure to open, read or write a bag raises :class:`BagError`.
+receive times only where stated. A damaged rosbag2 bag (cut short, overwritten) is read as far as
+it can be by :mod:`msg_tools.bag_recovery`; what was skipped goes to a :class:`ReadReport`. Every
+other failure to open, read or write a bag raises :class:`BagError`.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import apsw
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag1 import ReaderError as Rosbag1ReaderError
@@ -26,6 +29,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys.base import TypesysError
 
 from dbenet_core.errors import InputError
+from msg_tools.bag_recovery import BagDamageError, ReadReport, RecoveryReader, storage_files
 from msg_tools.messages import jazzy_typestore, stamp_ns_of
 from msg_tools.pointcloud2 import DecodedCloud, PointCloud2Error, decode_pointcloud2
 
@@ -40,6 +44,7 @@ _READ_ERRORS = (
     SerdeError,
     TypesysError,
     sqlite3.Error,
+    apsw.Error,
     struct.error,
     OSError,
     EOFError,
@@ -88,17 +93,64 @@ class MalformedCloud:
 
 
 @contextmanager
-def _open_reader(path: Path | str) -> Iterator[AnyReader]:
+def _open_reader(path: Path | str, report: ReadReport) -> Iterator[AnyReader | RecoveryReader]:
+    """rosbags' reader of the bag, or a :class:`RecoveryReader` of its readable part when rosbags
+    cannot open a damaged rosbag2 bag (the reason goes to ``report``)."""
     path = Path(path)
     if not path.exists():
         raise BagError(f"bag not found: {path}")
     try:
-        with AnyReader([path], default_typestore=jazzy_typestore()) as reader:
-            yield reader
-    except BagError:
-        raise
+        reader = AnyReader([path], default_typestore=jazzy_typestore())
+        reader.open()
     except _READ_ERRORS as err:
-        raise BagError(f"cannot read bag {path}: {type(err).__name__}: {err}") from err
+        yield _recovery_reader(path, report, f"rosbags cannot open it ({type(err).__name__}: {err})")
+        return
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
+def _recovery_reader(path: Path, report: ReadReport, why: str) -> RecoveryReader:
+    if not storage_files(path):
+        raise BagError(f"cannot read bag {path}: {why}")
+    report.note(f"{path}: damaged, {why}; reading the intact messages")
+    try:
+        return RecoveryReader(path, report)
+    except BagDamageError as err:
+        raise BagError(f"cannot read bag {path}: {why}; {err}") from err
+
+
+def _messages(
+    reader: AnyReader | RecoveryReader, path: Path | str, connections: list[Any], report: ReadReport
+) -> Iterator[tuple[Any, int, bytes]]:
+    """(connection, bag stamp ns, CDR bytes) of ``connections``; when rosbags fails in the middle of
+    a damaged bag, the rest comes from a RecoveryReader, after the messages already yielded."""
+    yielded = 0
+    try:
+        for message in reader.messages(connections=connections):
+            yield message
+            yielded += 1
+        expected = sum(getattr(connection, "msgcount", 0) for connection in connections)
+        if yielded < expected:
+            report.note(f"{path}: {yielded} of the {expected} messages in its index were readable", expected - yielded)
+        return
+    except _READ_ERRORS as err:
+        if isinstance(reader, RecoveryReader):
+            raise BagError(f"cannot read bag {path}: {type(err).__name__}: {err}") from err
+        why = f"rosbags failed after {yielded} messages ({type(err).__name__}: {err})"
+    recovery = _recovery_reader(Path(path), report, why)
+    topics = {connection.topic for connection in connections}
+    rest = [connection for connection in recovery.connections if connection.topic in topics]
+    yield from islice(recovery.messages(rest), yielded, None)
+
+
+def _deserialize(reader: AnyReader | RecoveryReader, rawdata: bytes, msgtype: str) -> Any:
+    """The message, or a :class:`BagError` saying why its bytes are not a ``msgtype``."""
+    try:
+        return reader.deserialize(rawdata, msgtype)
+    except _READ_ERRORS as err:
+        raise BagError(f"cannot deserialise a {msgtype}: {type(err).__name__}: {err}") from err
 
 
 def _topic_types(reader: AnyReader) -> dict[str, str | None]:
@@ -107,7 +159,7 @@ def _topic_types(reader: AnyReader) -> dict[str, str | None]:
 
 def pointcloud_topics(path: Path | str) -> list[str]:
     """Sorted names of the topics of type sensor_msgs/PointCloud2 in the bag at ``path``."""
-    with _open_reader(path) as reader:
+    with _open_reader(path, ReadReport()) as reader:
         return sorted(topic for topic, msgtype in _topic_types(reader).items() if msgtype == POINTCLOUD2)
 
 
@@ -134,29 +186,35 @@ def iter_pointclouds(
     end: int | None = None,
     every: int = 1,
     on_error: str = "raise",
+    report: ReadReport | None = None,
 ) -> Iterator[BagCloud | MalformedCloud]:
     """Decoded PointCloud2 messages of ``topic`` in bag order, from message index ``start`` to ``end``
     (exclusive), every ``every``-th one.
 
     With ``topic=None`` the bag's only PointCloud2 topic is used; a BagError lists the topics when
-    there is none or more than one. A malformed cloud raises BagError naming its index
-    (``on_error="raise"``), or is yielded as a :class:`MalformedCloud` and reading goes on
-    (``on_error="report"``).
+    there is none or more than one. A message that cannot be deserialised or decoded raises BagError
+    naming its index (``on_error="raise"``), or is yielded as a :class:`MalformedCloud` and reading
+    goes on (``on_error="report"``; stamp and frame are then the bag's receive time and "" when the
+    header itself is unreadable). A damaged bag is read as far as it can be (:mod:`msg_tools.bag_recovery`):
+    the messages lost to the damage, and why, are added to ``report``, and the indices count the
+    readable messages.
     """
     if on_error not in ON_ERROR_CHOICES:
         raise BagError(f"on_error is {on_error!r}; expected one of {list(ON_ERROR_CHOICES)}")
     if every < 1 or (start is not None and start < 0) or (end is not None and end < 0):
         raise BagError(f"invalid selection start={start}, end={end}, every={every} (indices >= 0, every >= 1)")
-    with _open_reader(path) as reader:
+    report = ReadReport() if report is None else report
+    with _open_reader(path, report) as reader:
         chosen = _choose_pointcloud_topic(reader, path, topic)
         connections = [c for c in reader.connections if c.topic == chosen]
-        selected = islice(enumerate(reader.messages(connections=connections)), start, end, every)
-        for index, (connection, _, rawdata) in selected:
-            msg = reader.deserialize(rawdata, connection.msgtype)
-            stamp_ns, frame_id = stamp_ns_of(msg.header), msg.header.frame_id
+        selected = islice(enumerate(_messages(reader, path, connections, report)), start, end, every)
+        for index, (connection, bag_stamp_ns, rawdata) in selected:
+            stamp_ns, frame_id = bag_stamp_ns, ""
             try:
+                msg = _deserialize(reader, rawdata, connection.msgtype)
+                stamp_ns, frame_id = stamp_ns_of(msg.header), msg.header.frame_id
                 cloud = decode_pointcloud2(msg)
-            except PointCloud2Error as err:
+            except (BagError, PointCloud2Error) as err:
                 if on_error == "raise":
                     raise BagError(f"{path}: message {index} on {chosen}: {err}") from err
                 yield MalformedCloud(topic=chosen, index=index, stamp_ns=stamp_ns, frame_id=frame_id, error=str(err))
@@ -165,20 +223,26 @@ def iter_pointclouds(
 
 
 def count_messages(path: Path | str, topic: str) -> int:
-    """Number of messages on ``topic`` in the bag; BagError listing the topics when it is absent."""
-    with _open_reader(path) as reader:
+    """Number of messages on ``topic`` in the bag (of a damaged bag: the readable ones); BagError
+    listing the topics when it is absent."""
+    with _open_reader(path, ReadReport()) as reader:
         topics = reader.topics
         if topic not in topics:
             raise BagError(f"{path}: no topic {topic!r}; topics: {', '.join(sorted(topics))}")
         return int(topics[topic].msgcount)
 
 
-def iter_messages(path: Path | str, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, Any]]:
+def iter_messages(
+    path: Path | str, topics: Iterable[str] | None = None, report: ReadReport | None = None
+) -> Iterator[tuple[str, str, int, Any]]:
     """(topic, msgtype, bag receive stamp in ns, deserialised message) of every message, in bag time order.
 
-    ``topics`` restricts the topics read; a topic not in the bag raises BagError.
+    ``topics`` restricts the topics read; a topic not in the bag raises BagError. Of a damaged bag
+    the intact messages are read, in file order; those lost or not deserialisable are skipped and
+    counted in ``report`` with the reasons.
     """
-    with _open_reader(path) as reader:
+    report = ReadReport() if report is None else report
+    with _open_reader(path, report) as reader:
         connections = reader.connections
         if topics is not None:
             wanted = set(topics)
@@ -187,8 +251,13 @@ def iter_messages(path: Path | str, topics: Iterable[str] | None = None) -> Iter
             connections = [c for c in connections if c.topic in wanted]
         if not connections:
             return
-        for connection, stamp_ns, rawdata in reader.messages(connections=connections):
-            yield connection.topic, connection.msgtype, stamp_ns, reader.deserialize(rawdata, connection.msgtype)
+        for connection, stamp_ns, rawdata in _messages(reader, path, connections, report):
+            try:
+                msg = _deserialize(reader, rawdata, connection.msgtype)
+            except BagError as err:
+                report.note(f"{connection.topic} at {stamp_ns} ns: {err}; skipped", skipped=1)
+                continue
+            yield connection.topic, connection.msgtype, stamp_ns, msg
 
 
 class BagWriter:

@@ -12,13 +12,14 @@ from msg_tools.pointcloud2 import encode_pointcloud2
 
 
 def write_drive_bag(path: Path, num_scans: int, malformed: Collection[int] = (), seed: int = 5,
-                    topic: str = "/points") -> list[int]:
-    """Write ``num_scans`` drive scans as PointCloud2 on ``topic`` (frame velo_link); the clouds
-    whose indices are in ``malformed`` lose their last 4 data bytes. Returns the header stamps (ns)."""
+                    topic: str = "/points", storage: str = "mcap") -> list[int]:
+    """Write ``num_scans`` drive scans as PointCloud2 on ``topic`` (frame velo_link) to a ``storage``
+    bag; the clouds whose indices are in ``malformed`` lose their last 4 data bytes. Returns the
+    header stamps (ns)."""
     store = jazzy_typestore()
     drive = generate_drive(num_scans=num_scans, seed=seed)
     stamps = [10**9 + round(float(t) * 1e9) for t in drive.times]
-    with BagWriter(path) as writer:
+    with BagWriter(path, storage=storage) as writer:
         for index, (scan, stamp) in enumerate(zip(drive.scans, stamps)):
             msg = encode_pointcloud2(scan[:, :3], stamp_ns=stamp, frame_id="velo_link", flavour=store)
             if index in malformed:

@@ -156,8 +156,8 @@ def test_missing_and_corrupt_bags_raise_bag_error(tmp_path: Path) -> None:
     good = tmp_path / "good"
     write_example_bag(good, "mcap")
     (mcap,) = good.glob("*.mcap")
-    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
-    with pytest.raises(BagError, match="cannot read bag"):
+    mcap.write_bytes(b"\x89MCAX0\r\n" + mcap.read_bytes()[8:])
+    with pytest.raises(BagError, match="cannot read bag.*not an mcap file"):
         list(iter_messages(good))
     (good / "metadata.yaml").write_text("rosbag2_bagfile_information: [")
     with pytest.raises(BagError, match="cannot read bag"):

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig, preset, with_voxel_size
+from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
 from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 
 if TYPE_CHECKING:
@@ -28,16 +29,7 @@ LAZY_SUBCOMMANDS = {
     "train": ("dbenet_core.training.cli", "train or fine-tune a descriptor network"),
     "synth": ("dbenet_core.synthetic.cli", "generate synthetic indoor fragments or outdoor drives"),
 }
-EXIT_ACCEPTED, EXIT_REJECTED, EXIT_UNUSABLE = 0, 1, 2
-INPUT_ERROR_TYPES = {
-    "dbenet_core.io": "PointCloudIOError",
-    "dbenet_core.registration": "RegistrationError",
-    "dbenet_core.features": "DescriptorError",
-    "dbenet_core.datasets.threedmatch": "ThreeDMatchError",
-    "dbenet_core.datasets.kitti": "KittiError",
-    "dbenet_core.checkpoints": "CheckpointError",
-    "dbenet_core.model.dbenet": "ModelInputError",
-}
+EXIT_ACCEPTED = 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -52,15 +44,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exit_request.code or 0)
     try:
         return args.handler(args)
-    except _input_errors() as error:
-        print(f"dbenet: error: {error}", file=sys.stderr)
-        return EXIT_UNUSABLE
-
-
-def _input_errors() -> tuple[type[Exception], ...]:
-    """The project's bad-input exception types among the modules loaded so far (none imported here)."""
-    loaded = (sys.modules.get(module) for module in INPUT_ERROR_TYPES)
-    return tuple(getattr(module, name) for module, name in zip(loaded, INPUT_ERROR_TYPES.values()) if module is not None)
+    except InputError as error:
+        return report_input_error("dbenet", error)
 
 
 def _run_lazy_subcommand(name: str, argv: list[str]) -> int:
@@ -69,7 +54,7 @@ def _run_lazy_subcommand(name: str, argv: list[str]) -> int:
         module = import_module(module_name)
     except Exception as error:  # any failure of an optional stack is reported, not raised
         print(f"dbenet {name}: unavailable ({type(error).__name__}: {error})", file=sys.stderr)
-        return EXIT_UNUSABLE
+        return EXIT_BAD_INPUT
     parser = argparse.ArgumentParser(prog=f"dbenet {name}", description=description)
     module.add_arguments(parser)
     try:
@@ -96,7 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
     threedmatch = evaluation.add_parser("3dmatch", help="3DMatch / 3DLoMatch test set (FMR, IR, RR)")
     threedmatch.add_argument("--root", required=True, help="folder with fragments/<scene>/ and benchmarks/<benchmark>/<scene>/")
     threedmatch.add_argument("--benchmark", choices=["3DMatch", "3DLoMatch"], default="3DMatch")
-    threedmatch.add_argument("--keypoints", type=int, default=5000, help="random keypoints per fragment (0: all)")
     threedmatch.add_argument("--scenes", nargs="+", help="only these scenes")
     threedmatch.add_argument("--max-pairs", type=int, help="at most this many pairs per scene")
     _add_pipeline_arguments(threedmatch, default_preset="indoor")
@@ -125,13 +109,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_pipeline_arguments(parser: argparse.ArgumentParser, default_preset: str) -> None:
+    """The preset and its overrides; every override defaults to None, meaning "the preset's"."""
     parser.add_argument("--preset", choices=["indoor", "outdoor"], default=default_preset, help=f"default: {default_preset}")
     parser.add_argument("--descriptor", choices=["dbenet", "fpfh"], help="default: the preset's (dbenet)")
-    parser.add_argument("--model", help="shipped model name (indoor, outdoor) or checkpoint path")
-    parser.add_argument("--device", help="torch device of the network, e.g. cpu or cuda")
+    parser.add_argument("--model", help="shipped model name (indoor, outdoor) or checkpoint path (default: the preset's)")
+    parser.add_argument("--device", help="torch device of the network, e.g. cpu or cuda (default: the preset's, cpu)")
     parser.add_argument("--voxel", type=_positive_float, help="voxel size in metres (default: the preset's)")
-    parser.add_argument("--refine", action="store_true", help="refine with point-to-plane ICP")
-    parser.add_argument("--seed", type=int, default=0, help="seed of keypoint sampling and RANSAC")
+    parser.add_argument("--keypoints", type=int, help="random keypoints per cloud for matching (default: the preset's; 0: all)")
+    parser.add_argument("--refine", action="store_true", help="refine with point-to-plane ICP (default: the preset's)")
+    parser.add_argument("--seed", type=int, help="seed of keypoint sampling and RANSAC (default: the preset's)")
 
 
 def _add_report_arguments(parser: argparse.ArgumentParser, handler: Callable[[argparse.Namespace], int]) -> None:
@@ -149,19 +135,25 @@ def _positive_float(text: str) -> float:
 
 
 def config_from_args(args: argparse.Namespace) -> RegistrationConfig:
-    """The preset with the command-line overrides applied."""
+    """The preset with the command-line overrides applied (an option left out keeps the preset's value)."""
     config = preset(args.preset)
     if args.voxel is not None:
         config = with_voxel_size(config, args.voxel)
-    descriptor_overrides = {
-        key: value for key, value in (("name", args.descriptor), ("model", args.model), ("device", args.device)) if value is not None
-    }
+    descriptor = _given(("name", args.descriptor), ("model", args.model), ("device", args.device))
+    match = _given(("seed", args.seed))
+    if args.keypoints is not None:
+        match["num_keypoints"] = args.keypoints or None  # 0: every keypoint
     return config.replace(
-        descriptor=dataclasses.replace(config.descriptor, **descriptor_overrides),
+        descriptor=dataclasses.replace(config.descriptor, **descriptor),
         refine=dataclasses.replace(config.refine, method="point_to_plane" if args.refine else config.refine.method),
-        match=dataclasses.replace(config.match, seed=args.seed),
-        ransac=dataclasses.replace(config.ransac, seed=args.seed),
+        match=dataclasses.replace(config.match, **match),
+        ransac=dataclasses.replace(config.ransac, **_given(("seed", args.seed))),
     )
+
+
+def _given(*overrides: tuple[str, object]) -> dict[str, object]:
+    """The ``(field, value)`` overrides whose value was given (not None)."""
+    return {name: value for name, value in overrides if value is not None}
 
 
 def format_result(result: RegistrationResult) -> str:
@@ -205,9 +197,7 @@ def _print_report(report: BenchmarkReport, args: argparse.Namespace) -> int:
 def _eval_3dmatch(args: argparse.Namespace) -> int:
     from dbenet_core.evaluation import evaluate_3dmatch
 
-    report = evaluate_3dmatch(
-        args.root, config_from_args(args), args.benchmark, args.keypoints or None, args.scenes, args.max_pairs, not args.quiet
-    )
+    report = evaluate_3dmatch(args.root, config_from_args(args), args.benchmark, args.scenes, args.max_pairs, not args.quiet)
     return _print_report(report, args)
 
 

@@ -19,14 +19,20 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from dbenet_core.errors import InputError
+
 DescriptorName = Literal["dbenet", "fpfh"]
 RefineMethod = Literal["none", "point_to_plane"]
 
 
+class ConfigError(InputError):
+    """A configuration value or section that cannot be used (also a ``ValueError``)."""
+
+
 def _check_optional_count(name: str, value: Any) -> None:
-    """Raise ``ValueError`` unless ``value`` is None or an int of at least 1."""
+    """Raise :class:`ConfigError` unless ``value`` is None or an int of at least 1."""
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-        raise ValueError(f"{name} must be None or an integer of at least 1, got {value!r}")
+        raise ConfigError(f"{name} must be None or an integer of at least 1, got {value!r}")
 
 
 @dataclass
@@ -110,7 +116,7 @@ class RansacConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.confidence <= 1.0:
-            raise ValueError(f"ransac.confidence must be in [0, 1], got {self.confidence!r}")
+            raise ConfigError(f"ransac.confidence must be in [0, 1], got {self.confidence!r}")
 
 
 @dataclass
@@ -190,17 +196,17 @@ class RegistrationConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "RegistrationConfig":
-        """Build from a nested dict (e.g. parsed YAML); unknown keys raise ``ValueError``."""
+        """Build from a nested dict (e.g. parsed YAML); unknown keys raise :class:`ConfigError`."""
         kinds = {f.name: f.default_factory for f in dataclasses.fields(cls)}  # type: ignore[misc]
         sections = {}
         for name, values in data.items():
             if name not in kinds:
-                raise ValueError(f"unknown configuration section {name!r}; expected one of {sorted(kinds)}")
+                raise ConfigError(f"unknown configuration section {name!r}; expected one of {sorted(kinds)}")
             section_cls = type(kinds[name]())
             known = {f.name for f in dataclasses.fields(section_cls)}
             unknown = set(values) - known
             if unknown:
-                raise ValueError(f"unknown keys in section {name!r}: {sorted(unknown)}")
+                raise ConfigError(f"unknown keys in section {name!r}: {sorted(unknown)}")
             sections[name] = section_cls(**values)
         return cls(**sections)
 
@@ -241,11 +247,11 @@ def preset(name: str) -> RegistrationConfig:
     try:
         return PRESETS[name]()
     except KeyError:
-        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+        raise ConfigError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
 
 
 def with_voxel_size(config: RegistrationConfig, voxel_size: float) -> RegistrationConfig:
     """Copy of ``config`` at another voxel size (metres); voxel-relative distances follow."""
     if not voxel_size > 0:
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+        raise ConfigError(f"voxel_size must be positive, got {voxel_size}")
     return config.replace(voxel=dataclasses.replace(config.voxel, voxel_size=float(voxel_size)))

@@ -8,6 +8,8 @@ once and exit with code 2 for an ``InputError``. Anything else is a bug and keep
 
 from __future__ import annotations
 
+import sys
+
 
 class DbenetError(Exception):
     """Base of every error that dbenet raises deliberately."""
@@ -19,3 +21,10 @@ class InputError(DbenetError, ValueError):
 
 EXIT_REJECTED = 1
 EXIT_BAD_INPUT = 2
+
+
+def report_input_error(program: str, error: Exception) -> int:
+    """Print ``<program>: error: <message>`` as one line on stderr and return :data:`EXIT_BAD_INPUT`:
+    what an entry point does with the one :class:`InputError` it catches."""
+    print(f"{program}: error: {error}", file=sys.stderr)
+    return EXIT_BAD_INPUT

@@ -94,7 +94,6 @@ def evaluate_3dmatch(
     root: str | Path,
     config: RegistrationConfig,
     benchmark: str = "3DMatch",
-    num_keypoints: int | None = 5000,
     scenes: list[str] | None = None,
     max_pairs: int | None = None,
     progress: bool = True,
@@ -102,9 +101,10 @@ def evaluate_3dmatch(
     """3DMatch / 3DLoMatch: per scene FMR (IR > 5 %), IR (matches within 10 cm under GT; one-way
     nearest neighbours source -> target over the sampled keypoints, the FCGF protocol, whatever
     ``config.match.mutual`` says; registration keeps the configured matching) over all pairs, RR (gt.info RMSE proxy <= 0.2 m) over non-consecutive pairs; summaries average the scenes.
-    ``num_keypoints`` random keypoints (seeded) per fragment; ``max_pairs`` caps pairs per scene."""
+    ``config.match.num_keypoints`` random keypoints (seeded) per fragment, as :func:`register`
+    samples them; ``max_pairs`` caps pairs per scene."""
     dataset = ThreeDMatchTest(root, benchmark)
-    config = config.replace(match=dataclasses.replace(config.match, num_keypoints=num_keypoints))
+    num_keypoints = config.match.num_keypoints
     one_way = dataclasses.replace(config.match, mutual=False)
     chosen = dataset.scenes if scenes is None else scenes
     unknown = sorted(set(chosen) - set(dataset.scenes))

@@ -33,13 +33,18 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 from tqdm import tqdm
 
+from dbenet_core.errors import InputError, report_input_error
 from dbenet_ros.recorder import wait_until
 from msg_tools.bags import BagCloud, BagError, MalformedCloud, count_messages, iter_pointclouds, pointcloud_topics
 from msg_tools.messages import make_time, rclpy_message_class
-from msg_tools.pointcloud2 import POSITION_NAMES, PointCloud2Error, encode_pointcloud2
+from msg_tools.pointcloud2 import POSITION_NAMES, encode_pointcloud2
 
 NODE_NAME = "dbenet_play_bag"
 CLOCK_TOPIC = "/clock"
+
+
+class PlayBagError(InputError):
+    """A play option that cannot be used (rate, remap, a --paced-by topic without publisher)."""
 
 
 @dataclass
@@ -68,7 +73,7 @@ class Pacer:
         self.count = 0
         msgtype = self._wait_for(lambda: dict(node.get_topic_names_and_types()).get(topic), timeout_s)
         if not msgtype:
-            raise ValueError(f"--paced-by topic {topic} has no publisher after {timeout_s} s")
+            raise PlayBagError(f"--paced-by topic {topic} has no publisher after {timeout_s} s")
         node.create_subscription(rclpy_message_class(msgtype[0]), topic, self._count, QoSProfile(depth=100))
 
     def _count(self, _msg: Any) -> None:
@@ -86,12 +91,12 @@ class Pacer:
 
 
 def parse_remaps(remaps: Sequence[str]) -> dict[str, str]:
-    """``["T:=NEW", ...]`` -> {T: NEW}; ValueError naming a malformed entry."""
+    """``["T:=NEW", ...]`` -> {T: NEW}; :class:`PlayBagError` naming a malformed entry."""
     pairs = {}
     for remap in remaps:
         old, separator, new = remap.partition(":=")
         if not separator or not old or not new:
-            raise ValueError(f"remap {remap!r} is not of the form TOPIC:=NEW_TOPIC")
+            raise PlayBagError(f"remap {remap!r} is not of the form TOPIC:=NEW_TOPIC")
         pairs[old] = new
     return pairs
 
@@ -116,7 +121,7 @@ def play(bag: Path | str, node: Node, options: PlayOptions) -> int:
     Raises BagError for an unreadable bag or unknown topic."""
     bag = Path(bag)
     if not options.rate > 0:
-        raise ValueError(f"rate must be positive, got {options.rate}")
+        raise PlayBagError(f"rate must be positive, got {options.rate}")
     topics = options.topics or pointcloud_topics(bag)
     if not topics:
         raise BagError(f"{bag}: no PointCloud2 topic to play")
@@ -173,7 +178,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns 0 on success, 1 on a bad bag or argument."""
+    """Command line entry point; returns 0 on success, 2 on a bad bag or argument."""
     argv = list(sys.argv if args is None else ["play_bag", *args])
     options = _parser().parse_args(remove_ros_args(argv)[1:])
     try:
@@ -182,16 +187,14 @@ def main(args: Sequence[str] | None = None) -> int:
             best_effort=options.best_effort, wait_for_subscribers_s=options.wait_for_subscribers,
             linger_s=options.linger, paced_by=options.paced_by, pace_timeout_s=options.pace_timeout,
         )
-    except ValueError as err:
-        print(f"play_bag: error: {err}", file=sys.stderr)
-        return 1
+    except InputError as err:
+        return report_input_error("play_bag", err)
     rclpy.init(args=argv)
     node = rclpy.create_node(NODE_NAME)
     try:
         count = play(options.bag, node, play_options)
-    except (BagError, PointCloud2Error, ValueError) as err:
-        print(f"play_bag: error: {err}", file=sys.stderr)
-        return 1
+    except InputError as err:
+        return report_input_error("play_bag", err)
     except KeyboardInterrupt:
         return 130
     finally:

@@ -38,11 +38,10 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from dbenet_core.checkpoints import CheckpointError
 from dbenet_core.errors import InputError
-from dbenet_core.features import DescriptorError, descriptor_model
+from dbenet_core.features import descriptor_model
 from dbenet_core.odometry import Odometry
-from dbenet_core.registration import RegistrationError, register
+from dbenet_core.registration import register
 from dbenet_ros.outputs import (
     ALIGNED_POINTS,
     CORRESPONDENCES,
@@ -56,10 +55,10 @@ from dbenet_ros.outputs import (
     step_status,
     step_values,
 )
-from dbenet_ros.params import ParameterError, declare_parameters
+from dbenet_ros.params import declare_parameters
 from msg_tools.messages import rclpy_message_class, stamp_ns_of
 from msg_tools.pairing import ApproxTimePairer
-from msg_tools.pointcloud2 import PointCloud2Error, decode_pointcloud2
+from msg_tools.pointcloud2 import decode_pointcloud2
 
 NODE_NAME = "dbenet_register"
 PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
@@ -307,7 +306,7 @@ class RegisterNode(Node):
                 else:
                     self._process_pair(scan, target)
                 continue
-            except (InputRejected, PointCloud2Error, RegistrationError) as err:
+            except InputError as err:
                 text = f"input refused: {err}"
             except Exception as err:  # noqa: BLE001 - one frame's failure must not stop the node
                 self.get_logger().error(f"registration failed: {err}\n{traceback.format_exc()}")
@@ -376,7 +375,7 @@ def main(args: list[str] | None = None) -> int:
     logger = rclpy.logging.get_logger(NODE_NAME)
     try:
         node = RegisterNode()
-    except (ParameterError, ParameterException, CheckpointError, DescriptorError) as err:
+    except (InputError, ParameterException) as err:
         logger.fatal(f"cannot start: {err} (see docs/ROS.md; descriptor:=fpfh needs no weights)")
         rclpy.try_shutdown()
         return 2

@@ -38,15 +38,13 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from dbenet_core.checkpoints import CheckpointError
 from dbenet_core.config import RegistrationConfig
-from dbenet_core.datasets.kitti import KittiError, read_calib, read_poses, velo_poses_from_camera
-from dbenet_core.errors import InputError
-from dbenet_core.features import DescriptorError
+from dbenet_core.datasets.kitti import read_calib, read_poses, velo_poses_from_camera
+from dbenet_core.errors import InputError, report_input_error
 from dbenet_core.odometry import Odometry
 from dbenet_core.registration import RegistrationError
 from dbenet_ros.outputs import DIAGNOSTICS, OutputBuilder, OutputOptions, step_status, step_values
-from dbenet_ros.params import DEFAULT_PRESET, NODE_PARAMETERS, ParameterError, check_node_values, registration_config
+from dbenet_ros.params import DEFAULT_PRESET, NODE_PARAMETERS, check_node_values, registration_config
 from dbenet_ros.trajectory import (
     Trajectory,
     ground_truth_at,
@@ -57,7 +55,7 @@ from dbenet_ros.trajectory import (
     write_tum,
 )
 from msg_tools.bags import BagError, BagWriter, MalformedCloud, count_messages, iter_messages, iter_pointclouds
-from msg_tools.messages import MessageError, stamp_ns_of
+from msg_tools.messages import stamp_ns_of
 from msg_tools.poses import pose_msg_to_matrix
 
 GROUND_TRUTH_TOPIC = "/kitti/ground_truth/pose"
@@ -288,7 +286,7 @@ def output_options(node_values: dict[str, Any]) -> OutputOptions:
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns 0 on success, 1 on bad input, 2 on a bad parameter."""
+    """Command line entry point; returns 0 on success, 2 on bad input (bag, parameter, file)."""
     options = _parser().parse_args(args)
     try:
         config, node_values = config_from_options(options)
@@ -299,12 +297,8 @@ def main(args: Sequence[str] | None = None) -> int:
             output_options=output_options(node_values), ground_truth_poses=truth,
             ground_truth_topic=options.gt_topic, start=options.start, end=options.end, every=options.every,
         )
-    except ParameterError as err:
-        print(f"replay: error: {err}", file=sys.stderr)
-        return 2
-    except (BagError, ReplayError, KittiError, MessageError, DescriptorError, CheckpointError) as err:
-        print(f"replay: error: {err}", file=sys.stderr)
-        return 1
+    except InputError as err:
+        return report_input_error("replay", err)
     counts, metrics = result.counts, result.metrics
     summary = (f"replay: {counts.frames} clouds, {counts.accepted} accepted, {counts.rejected} rejected, "
                f"{counts.refused} refused; latency p50 {metrics['latency']['p50_ms']:.0f} ms")

@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dbenet_core.datasets.kitti import KittiError, KittiSequence
-from msg_tools.bags import STORAGE_PLUGINS, BagError, BagWriter
-from msg_tools.messages import NANOSECONDS_PER_SECOND, MessageError
+from dbenet_core.datasets.kitti import KittiSequence
+from dbenet_core.errors import EXIT_BAD_INPUT, InputError, report_input_error
+from msg_tools.bags import STORAGE_PLUGINS, BagWriter
+from msg_tools.messages import NANOSECONDS_PER_SECOND
 from msg_tools.pointcloud2 import encode_pointcloud2
 from msg_tools.poses import odometry, pose_stamped, tf_message, transform_stamped
 
@@ -91,17 +92,16 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns the exit status (0 on success, 1 on bad input)."""
+    """Command line entry point; returns the exit status (0 on success, 2 on bad input)."""
     args = _parser().parse_args(argv)
     if not args.start_time >= 0:
         print(f"kitti2bag: error: --start-time must be non-negative, got {args.start_time}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
     try:
         sequence = KittiSequence.from_dir(args.sequence_dir, args.poses)
         count = convert(sequence, args.output_bag, storage=args.storage, start_time_s=args.start_time)
-    except (KittiError, BagError, MessageError) as err:
-        print(f"kitti2bag: error: {err}", file=sys.stderr)
-        return 1
+    except InputError as err:
+        return report_input_error("kitti2bag", err)
     poses = "with" if sequence.poses_camera is not None else "without"
     print(f"kitti2bag: wrote {count} scans {poses} ground-truth poses to {args.output_bag} ({args.storage})")
     return 0

@@ -136,3 +136,23 @@ def test_help_lists_every_subcommand(capsys):
     assert main(["--help"]) == 0
     usage = capsys.readouterr().out
     assert all(command in usage for command in ("register", "eval", "train", "synth"))
+
+
+@pytest.mark.parametrize("command", [["register", "a.ply", "b.ply"], ["eval", "3dmatch", "--root", "r"],
+                                     ["eval", "kitti", "--root", "r"], ["eval", "pairs", "list.txt"]])
+def test_options_left_out_keep_the_presets_values(command):
+    """`dbenet eval 3dmatch` measures what `register` does: keypoints and seeds are the preset's."""
+    from dbenet_core.cli import build_parser, config_from_args
+    from dbenet_core.config import preset
+
+    for name in ("indoor", "outdoor"):
+        assert config_from_args(build_parser().parse_args(command + ["--preset", name])) == preset(name)
+    config = config_from_args(build_parser().parse_args(command + ["--preset", "indoor", "--keypoints", "0", "--seed", "4"]))
+    assert config.match.num_keypoints is None and config.match.seed == config.ransac.seed == 4
+
+
+def test_any_input_error_of_the_family_exits_2_with_one_line(good_cloud, capsys):
+    """A configuration error (ConfigError, in no list of class names) is bad input too."""
+    assert main(["register", str(good_cloud), str(good_cloud), "--descriptor", "fpfh", "--keypoints", "-5"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("dbenet: error: match.num_keypoints must be None or an integer of at least 1") and error.count("\n") == 1

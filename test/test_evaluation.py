@@ -65,8 +65,8 @@ def test_eval_3dmatch_end_to_end(threedmatch_root, tmp_path, capsys):
 def test_inlier_ratio_uses_one_way_matches_whatever_the_registration_matching(threedmatch_root):
     config = indoor()
     config = config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"),
-                            match=dataclasses.replace(config.match, mutual=True))
-    report = evaluate_3dmatch(threedmatch_root, config, num_keypoints=2000, scenes=["7-scenes-redkitchen"], progress=False)
+                            match=dataclasses.replace(config.match, mutual=True, num_keypoints=2000))
+    report = evaluate_3dmatch(threedmatch_root, config, scenes=["7-scenes-redkitchen"], progress=False)
     kitchen = threedmatch_root / "fragments" / "7-scenes-redkitchen"
     target = compute_features(read_points(kitchen / "cloud_bin_0.ply"), config)
     source = compute_features(read_points(kitchen / "cloud_bin_5.npy"), config)

@@ -186,7 +186,7 @@ def test_kitti2bag_without_poses_and_with_bad_input(tmp_path: Path, capsys: pyte
     assert main([str(sequence.sequence_dir), str(tmp_path / "bag"), "--storage", "sqlite3"]) == 0
     assert count_messages(tmp_path / "bag", POINTCLOUD_TOPIC) == 3
     assert {topic for topic, *_ in iter_messages(tmp_path / "bag")} == {POINTCLOUD_TOPIC, "/tf_static"}
-    assert main([str(tmp_path / "nothing"), str(tmp_path / "bag2")]) == 1
+    assert main([str(tmp_path / "nothing"), str(tmp_path / "bag2")]) == 2
     assert "no velodyne/" in capsys.readouterr().err
-    assert main([str(sequence.sequence_dir), str(tmp_path / "bag")]) == 1
+    assert main([str(sequence.sequence_dir), str(tmp_path / "bag")]) == 2
     assert "already exists" in capsys.readouterr().err

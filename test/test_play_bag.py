@@ -18,7 +18,8 @@ import rclpy  # noqa: E402
 
 from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence  # noqa: E402
-from dbenet_ros.play_bag import PlayOptions, parse_remaps, play  # noqa: E402
+from dbenet_core.errors import EXIT_BAD_INPUT, InputError  # noqa: E402
+from dbenet_ros.play_bag import PlayOptions, main as play_bag_main, parse_remaps, play  # noqa: E402
 from bag_helpers import write_drive_bag  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
 from msg_tools.bags import iter_pointclouds  # noqa: E402
@@ -90,10 +91,12 @@ def test_a_malformed_cloud_is_skipped_and_playback_goes_on(tmp_path: Path, conte
     assert received == [stamps[0], stamps[2], stamps[3]]
 
 
-def test_parse_remaps_rejects_malformed_entries() -> None:
+def test_parse_remaps_rejects_malformed_entries(capsys) -> None:
     assert parse_remaps(["/a:=/b", "c:=d"]) == {"/a": "/b", "c": "d"}
-    with pytest.raises(ValueError, match="TOPIC:=NEW_TOPIC"):
+    with pytest.raises(InputError, match="TOPIC:=NEW_TOPIC"):
         parse_remaps(["/a=/b"])
+    assert play_bag_main(["missing_bag", "--remap", "/a=/b"]) == EXIT_BAD_INPUT
+    assert capsys.readouterr().err == "play_bag: error: remap '/a=/b' is not of the form TOPIC:=NEW_TOPIC\n"
 
 
 def test_a_bag_paced_by_diagnostics_drives_the_register_node_process(drive_bag, context) -> None:

@@ -103,16 +103,16 @@ def test_replay_selection_and_a_ground_truth_file_agree_with_the_bag_ground_trut
 
 def test_replay_refuses_bad_inputs_with_a_message(synthetic_bag, tmp_path: Path, capsys) -> None:
     bag, _ = synthetic_bag
-    assert replay_main([str(tmp_path / "missing"), "--out", str(tmp_path / "a")]) == 1
+    assert replay_main([str(tmp_path / "missing"), "--out", str(tmp_path / "a")]) == 2
     assert "bag not found" in capsys.readouterr().err
-    assert replay_main([str(bag), "--out", str(tmp_path / "b"), "--topic", "/kitti/ground_truth/pose"]) == 1
+    assert replay_main([str(bag), "--out", str(tmp_path / "b"), "--topic", "/kitti/ground_truth/pose"]) == 2
     assert "not a PointCloud2 topic" in capsys.readouterr().err
     (tmp_path / "c" / "bag").mkdir(parents=True)
-    assert replay_main([str(bag), "--out", str(tmp_path / "c"), *FAST]) == 1
+    assert replay_main([str(bag), "--out", str(tmp_path / "c"), *FAST]) == 2
     assert "already exists" in capsys.readouterr().err
     assert replay_main([str(bag), "--out", str(tmp_path / "d"), "--descriptor", "sift"]) == 2
     assert "descriptor" in capsys.readouterr().err
-    assert replay_main([str(bag), "--out", str(tmp_path / "e"), "-p", "voxel_size=0.5"]) == 1
+    assert replay_main([str(bag), "--out", str(tmp_path / "e"), "-p", "voxel_size=0.5"]) == 2
     assert "NAME:=VALUE" in capsys.readouterr().err
 
 

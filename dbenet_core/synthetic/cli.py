@@ -14,7 +14,9 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-EXIT_OK, EXIT_UNUSABLE = 0, 2
+from dbenet_core.errors import InputError, report_input_error
+
+EXIT_OK = 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,15 +76,11 @@ def _indoor(args: argparse.Namespace) -> str:
 
 def main(args: argparse.Namespace) -> int:
     """Generate and write the data set chosen by ``args``; prints a summary, returns the exit status."""
-    from dbenet_core.synthetic.errors import SyntheticError
-    from dbenet_core.datasets.kitti import KittiError
-
     start = time.perf_counter()
     try:
         summary = _outdoor(args) if args.kind == "outdoor" else _indoor(args)
-    except (SyntheticError, KittiError, OSError) as error:
-        print(f"dbenet synth: error: {error}", file=sys.stderr)
-        return EXIT_UNUSABLE
+    except (InputError, OSError) as error:  # OSError: the output folder cannot be written
+        return report_input_error("dbenet synth", error)
     print(f"{summary} in {time.perf_counter() - start:.1f} s")
     return EXIT_OK
 

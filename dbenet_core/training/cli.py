@@ -12,7 +12,9 @@ import os
 import sys
 from pathlib import Path
 
-from dbenet_core.training.loss import ContrastiveLossConfig, LossError
+from dbenet_core.errors import InputError, report_input_error
+from dbenet_core.model import FREEZE_STRATEGIES
+from dbenet_core.training.loss import ContrastiveLossConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,8 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", type=Path, help="initial weights: IMFNet / FCGF .pth or our .safetensors")
     parser.add_argument("--init-kind", choices=["imfnet", "fcgf", "own"],
                         help="format of --init (default: own for .safetensors)")
-    parser.add_argument("--freeze", default="none",
-                        help="none | encoder | encoder+attention | encoder+attention+decoder | encoder+decoder")
+    parser.add_argument("--freeze", default="none", choices=list(FREEZE_STRATEGIES),
+                        help="parts of the initial weights kept fixed (default: none)")
     parser.add_argument("--from-scratch", action="store_true", help="random init of every weight (no --init)")
     parser.add_argument("--kd", type=Path, help="teacher checkpoint (ours) for fused-feature distillation")
     parser.add_argument("--kd-weight", type=float, default=1.0)
@@ -81,15 +83,12 @@ def config_from_args(args: argparse.Namespace):
 
 def main(args: argparse.Namespace) -> int:
     """Run ``dbenet train``; prints a JSON summary, returns 0, or 2 with a message on bad input."""
-    from dbenet_core.checkpoints import CheckpointError
-    from dbenet_core.datasets.training_pairs import TrainingDataError
-    from dbenet_core.training.trainer import TrainingError, train
+    from dbenet_core.training.trainer import train
 
     try:
         result = train(config_from_args(args))
-    except (TrainingError, TrainingDataError, CheckpointError, LossError) as error:
-        print(f"dbenet train: {error}", file=sys.stderr)
-        return 2
+    except InputError as error:
+        return report_input_error("dbenet train", error)
     print(json.dumps({"step": result.step, "loss": result.loss, "validation": result.validation,
                       "model": str(result.model_path), "import_report": result.import_report}))
     return 0

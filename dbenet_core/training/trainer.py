@@ -41,14 +41,13 @@ from dbenet_core.datasets.training_pairs import (
 from dbenet_core.errors import InputError
 from dbenet_core.matching import match_features
 from dbenet_core.metrics import feature_match_recall, inlier_ratio
-from dbenet_core.model import ModelConfig, build_model, prepare_batch
+from dbenet_core.model import FREEZE_STRATEGIES, ModelConfig, build_model, prepare_batch
 from dbenet_core.training.loss import ContrastiveLossConfig, LossTerms, distillation_loss, hardest_contrastive_loss
 from dbenet_core.training.metrics_log import MetricsLog
 
 DatasetKind = Literal["threedmatch", "kitti"]
 PresetName = Literal["indoor", "outdoor"]
 InitKind = Literal["imfnet", "fcgf", "own"]
-FREEZE_STRATEGIES = ("none", "encoder", "encoder+attention", "encoder+attention+decoder", "encoder+decoder")
 STATE_FILE = "training_state.pt"
 CHECKPOINT_FILE = "checkpoint.safetensors"
 FINAL_FILE = "model.safetensors"
@@ -111,7 +110,7 @@ class TrainConfig:
         if self.steps < 1 or self.batch < 1 or self.checkpoint_every < 1:
             raise TrainingError("steps, batch and checkpoint_every must be positive")
         if self.freeze not in FREEZE_STRATEGIES:
-            raise TrainingError(f"unknown freeze strategy {self.freeze!r}; expected one of {FREEZE_STRATEGIES}")
+            raise TrainingError(f"unknown freeze strategy {self.freeze!r}; expected one of {sorted(FREEZE_STRATEGIES)}")
         if self.from_scratch and (self.init is not None or self.freeze != "none"):
             raise TrainingError("--from-scratch trains every weight from random init: it excludes --init and --freeze")
         if self.init is None and self.freeze != "none":

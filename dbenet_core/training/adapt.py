@@ -1,0 +1,320 @@
+"""``dbenet adapt``: fine-tune the descriptor on a robot's own unlabelled bag (SGP-style, DESIGN 2.5).
+
+1. Read the scans of one PointCloud2 topic (:mod:`~dbenet_core.training.adapt_inputs`).
+2. Pseudo ground truth: sequential registration with ICP refinement, or a given trajectory (TUM /
+   KITTI file, Odometry / PoseStamped / TF topic); candidate pairs a chosen distance apart, checked
+   by direct registration and triplet closure (:mod:`~dbenet_core.training.pseudo_poses`).
+3. The last fifth of the bag by time is kept out; the input model is measured on it (before).
+4. Fine-tune with :func:`dbenet_core.training.trainer.train` (same loss, random-rotation augmentation,
+   freeze strategy, checkpoints, progress bar, time budget) on the training pairs.
+5. Measure the adapted model on the kept-out part (after), write ``model.safetensors`` +
+   ``model.json``, ``report.json``, ``report.md``, ``curves.png``
+   (:mod:`~dbenet_core.training.adapt_report`).
+
+Everything is written into ``.<DIR>.adapt-work`` next to ``DIR`` and moved into place at the end, so
+``DIR`` is either complete or absent; ``--resume`` continues an interrupted run from that folder.
+Exit codes: 0 adapted, 1 the kept-out scores dropped (the input model stays the recommended one),
+2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dbenet_core.checkpoints import SHIPPED_MODELS, load_model, save_checkpoint
+from dbenet_core.config import DescriptorConfig, RefineConfig, RegistrationConfig, preset
+from dbenet_core.datasets.training_pairs import AugmentConfig, PairDataset, PairRecord
+from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError
+from dbenet_core.training.adapt_inputs import (
+    AdaptInputError,
+    BagScans,
+    bag_sha256,
+    poses_at_scans,
+    read_pose_file,
+    read_pose_topic,
+    read_scans,
+)
+from dbenet_core.training.adapt_report import compare, evaluate_model, write_report
+from dbenet_core.training.pseudo_poses import (
+    DISTANCE_RANGE,
+    CheckedPair,
+    PairCheckConfig,
+    PseudoTrajectory,
+    candidate_pairs,
+    check_pairs,
+    sequential_trajectory,
+)
+from dbenet_core.training.trainer import FREEZE_STRATEGIES, TrainConfig, train
+
+PRESET_OF_VOXEL = {0.025: "indoor", 0.3: "outdoor"}
+TEACHERS = ("fpfh", "model")
+
+
+@dataclass
+class AdaptConfig:
+    """One adaptation. ``model``: shipped name or checkpoint path (default: the preset's);
+    ``preset``: indoor / outdoor (default: the shipped model's name, or the checkpoint's voxel,
+    else outdoor). ``minutes`` bounds the fine-tuning (checkpointed), ``steps`` caps it.
+
+    Defaults: ``freeze="encoder+decoder"`` (DBENet Table 5's best, and the stage-2 recipe of the
+    shipped weights; docs/MODELS.md "Adapting to your sensor"), learning rate 0.01 (a tenth of
+    training from transferred weights: fine-tuning a trained model). ``teacher``: the descriptor
+    of the pseudo ground truth, ``fpfh`` (SGP's bootstrap; independent of the model being adapted,
+    which may fail on the new sensor: the shipped outdoor model registers a synthetic 16-beam drive
+    at identity, FPFH does not) or ``model`` (the input model).
+    """
+
+    bag: Path
+    out: Path
+    topic: str | None = None
+    model: str | None = None
+    preset: str | None = None
+    poses: Path | None = None
+    pose_topic: str | None = None
+    minutes: float = 10.0
+    steps: int = 2000
+    device: str = "cpu"
+    seed: int = 0
+    freeze: str = "encoder+decoder"
+    teacher: str = "fpfh"
+    lr: float = 0.01
+    batch: int = 2
+    crop_voxels: int | None = 2000
+    checkpoint_every: int = 50
+    max_scans: int = 300
+    min_scans: int = 10
+    held_out_fraction: float = 0.2
+    min_survival: float = 0.2
+    min_training_pairs: int = 4
+    max_eval_pairs: int = 20
+    repeats: int = 2
+    threads: int | None = None
+    resume: bool = False
+    progress: bool = True
+    checks: PairCheckConfig = field(default_factory=PairCheckConfig)
+
+
+def resolve_model(config: AdaptConfig) -> tuple[str, str, str]:
+    """(model name or path, preset, model variant) of ``config``; checks that the two fit."""
+    model = config.model or config.preset or "outdoor"
+    network = load_model(model)
+    voxel_preset = PRESET_OF_VOXEL.get(round(network.config.voxel_size, 6))
+    chosen = config.preset or (model if model in SHIPPED_MODELS else voxel_preset) or "outdoor"
+    if chosen not in ("indoor", "outdoor"):
+        raise AdaptInputError(f"unknown preset {chosen!r}; expected indoor or outdoor")
+    if voxel_preset != chosen:
+        raise AdaptInputError(f"model {model} works at a {network.config.voxel_size} m voxel; the {chosen} preset "
+                              f"uses {preset(chosen).voxel_size} m: pass the matching --preset / --model")
+    return model, chosen, network.config.variant
+
+
+def _teacher_config(base: RegistrationConfig, config: AdaptConfig) -> RegistrationConfig:
+    """The preset with the teacher's descriptor, the device and threads, and ICP refinement on."""
+    name = "fpfh" if config.teacher == "fpfh" else "dbenet"
+    descriptor = dataclasses.replace(base.descriptor, name=name, device=config.device, threads=config.threads)
+    refine = base.refine if base.refine.method != "none" else RefineConfig(method="point_to_plane")
+    return base.replace(descriptor=descriptor, refine=refine)
+
+
+def _trajectory(config: AdaptConfig, scans: BagScans, registration: RegistrationConfig) -> PseudoTrajectory:
+    if config.poses is None and config.pose_topic is None:
+        return sequential_trajectory(scans.points, scans.stamps, registration)
+    given = read_pose_file(config.poses) if config.poses is not None else \
+        read_pose_topic(config.bag, config.pose_topic, scans.frame_id)
+    indices, poses = poses_at_scans(given, scans)
+    return PseudoTrajectory(indices, poses, np.zeros(len(indices), dtype=int), given.source)
+
+
+def _checked_pairs(config: AdaptConfig, scans: BagScans, trajectory: PseudoTrajectory, held_out: np.ndarray,
+                   registration: RegistrationConfig, setting: str):
+    low, high = DISTANCE_RANGE[setting]
+    low = config.checks.min_distance if config.checks.min_distance is not None else low
+    high = config.checks.max_distance if config.checks.max_distance is not None else high
+    positions = trajectory.poses[:, :3, 3]
+    extent = float(np.linalg.norm(positions - positions[:1], axis=1).max()) if len(positions) else 0.0
+    candidates = candidate_pairs(trajectory, held_out, config.checks, (low, high))
+    if not candidates:
+        raise AdaptInputError(f"no scan pair is {low}-{high} m apart within one part of the bag (the sensor moved at "
+                              f"most {extent:.2f} m from its first pose along the {trajectory.source}): "
+                              "adaptation needs a sensor that moves")
+    pairs, summary = check_pairs(scans.points, candidates, held_out, registration, config.checks)
+    if (summary.survived < config.min_survival * summary.candidates or summary.training < config.min_training_pairs
+            or summary.held_out < 1):
+        raise AdaptInputError(
+            f"the pseudo ground truth fails its checks almost everywhere: {summary.survived} of {summary.candidates} "
+            f"candidate pairs survived ({summary.training} for training, {summary.held_out} kept out; needs "
+            f"{config.min_training_pairs} and 1, and {config.min_survival:.0%} of the candidates); rejected by "
+            f"registration {summary.rejected_registration} {summary.rejections}, low overlap {summary.low_overlap}, "
+            f"disagreeing with the trajectory {summary.disagreeing}, failed triplets {summary.failed_triplets}")
+    return pairs, summary
+
+
+def _datasets(scans: BagScans, pairs: list[CheckedPair], setting: str, voxel: float, crop: int | None, seed: int):
+    augment = (AugmentConfig.indoor if setting == "indoor" else AugmentConfig.outdoor)(voxel_size=voxel, crop_voxels=crop)
+
+    def records(held_out: bool) -> list[PairRecord]:
+        return [PairRecord(f"{p.source}-{p.target}", p.source, p.target, p.T_target_source)
+                for p in pairs if p.held_out == held_out]
+
+    load = scans.points.__getitem__
+    return PairDataset(records(False), augment, load, seed), PairDataset(records(True), augment, load, seed + 1)
+
+
+def _work_dir(out: Path) -> Path:
+    return out.parent / f".{out.name}.adapt-work"
+
+
+def _provenance(config: AdaptConfig, model: str, setting: str, scans: BagScans, trajectory: PseudoTrajectory,
+                summary, steps: int, digest: str) -> dict:
+    return {"adapted_from": model if model in SHIPPED_MODELS else Path(model).name,
+            "bag": {"name": Path(config.bag).resolve().name, "sha256": digest}, "topic": scans.topic,
+            "pose_source": trajectory.source, "scans": len(scans.points),
+            "pairs": {"training": summary.training, "held_out": summary.held_out}, "steps": steps,
+            "preset": setting, "freeze": config.freeze, "lr": config.lr, "seed": config.seed,
+            "minutes": config.minutes}
+
+
+def adapt(config: AdaptConfig) -> dict:
+    """Run one adaptation (module docstring); returns the report. Raises :class:`InputError` on bad input."""
+    out = Path(config.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise AdaptInputError(f"output folder {out} already exists and is not empty")
+    if config.poses is not None and config.pose_topic is not None:
+        raise AdaptInputError("--poses and --pose-topic exclude each other")
+    if config.teacher not in TEACHERS:
+        raise AdaptInputError(f"unknown teacher {config.teacher!r}; expected one of {TEACHERS}")
+    if config.freeze not in FREEZE_STRATEGIES:
+        raise AdaptInputError(f"unknown freeze strategy {config.freeze!r}; expected one of {FREEZE_STRATEGIES}")
+    model, setting, variant = resolve_model(config)
+    work = _work_dir(out)
+    if work.exists() and not config.resume:
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        report = _adapt_in(config, work, model, setting, variant)
+    except InputError:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    shutil.rmtree(work)
+    return report
+
+
+def _adapt_in(config: AdaptConfig, work: Path, model: str, setting: str, variant: str) -> dict:
+    base = preset(setting)
+    registration = _teacher_config(base.replace(descriptor=DescriptorConfig(model=model)), config)
+    scans = read_scans(config.bag, config.topic, base.voxel_size, config.max_scans, config.min_scans)
+    digest = bag_sha256(config.bag)
+    span = scans.stamps[-1] - scans.stamps[0]
+    held_out = scans.stamps >= scans.stamps[0] + (1.0 - config.held_out_fraction) * span
+    trajectory = _trajectory(config, scans, registration)
+    pairs, summary = _checked_pairs(config, scans, trajectory, held_out, registration, setting)
+    evaluation_pairs = [p for p in pairs if p.held_out][:config.max_eval_pairs]
+
+    def measure(name: str, label: str) -> dict:
+        measured = registration.replace(descriptor=dataclasses.replace(registration.descriptor, name="dbenet", model=name))
+        return evaluate_model(scans, evaluation_pairs, trajectory, held_out, measured, setting,
+                              config.repeats, config.seed, label)
+
+    before = measure(model, "before")
+    train_config = TrainConfig(
+        dataset="bag", root=Path(config.bag), out=work / "train", steps=config.steps, preset=setting, variant=variant,
+        batch=config.batch, lr=config.lr, init=Path(model), init_kind="own", freeze=config.freeze,
+        checkpoint_every=config.checkpoint_every, resume=config.resume and (work / "train").is_dir(),
+        val_pairs=config.max_eval_pairs, crop_voxels=config.crop_voxels, threads=config.threads, seed=config.seed,
+        device=config.device, progress=config.progress, time_limit_s=60.0 * config.minutes)
+    began = time.perf_counter()
+    trained = train(train_config, _datasets(scans, pairs, setting, base.voxel_size, config.crop_voxels, config.seed))
+    seconds = time.perf_counter() - began
+    provenance = _provenance(config, model, setting, scans, trajectory, summary, trained.step, digest)
+    context = {"input_model": provenance["adapted_from"], "preset": setting, "bag": provenance["bag"],
+               "topic": scans.topic, "pose_source": trajectory.source,
+               "scans": {"read": len(scans.points), "messages": scans.total_messages,
+                         "posed": len(trajectory.indices), "held_out": int(held_out.sum())},
+               "pairs": {**dataclasses.asdict(summary), "evaluated": len(evaluation_pairs)},
+               "training": {"steps": trained.step, "seconds": seconds, "loss": trained.loss, "freeze": config.freeze,
+                            "lr": config.lr, "minutes_budget": config.minutes, "validation": trained.validation}}
+    return _publish(Path(config.out), trained.model, provenance, work / "train" / "curves.png", model, before,
+                    lambda path: measure(str(path), "after"), context)
+
+
+def _publish(out: Path, network, provenance: dict, curves: Path, input_model: str, before: dict, measure,
+             context: dict) -> dict:
+    """Write the model, measure it (after), write the report, then move the folder to ``out``."""
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.adapt-final-", dir=out.parent))
+    try:
+        os.chmod(staging, 0o755)
+        save_checkpoint(network, staging / "model.safetensors", provenance=provenance, fp16=True)
+        after = measure(staging / "model.safetensors")
+        dropped = compare(before, after)
+        shutil.copy(curves, staging / "curves.png")
+        report = {"verdict": "worse" if dropped else "adapted", "dropped": dropped,
+                  "recommended_model": input_model if dropped else "model.safetensors", **context,
+                  "before": before, "after": after}
+        write_report(staging, report)
+        if out.exists():
+            out.rmdir()
+        staging.rename(out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return report
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``adapt`` options to ``parser``."""
+    defaults = AdaptConfig(bag=Path(), out=Path())
+    parser.add_argument("bag", type=Path, help="rosbag2 folder (sqlite3 / mcap) or ROS 1 .bag")
+    parser.add_argument("--out", type=Path, required=True, help="folder to create (must not exist or be empty)")
+    parser.add_argument("--topic", help="PointCloud2 topic (default: the bag's only one)")
+    parser.add_argument("--model", help="shipped model name (indoor, outdoor) or checkpoint path (default: the preset's)")
+    parser.add_argument("--preset", choices=["indoor", "outdoor"], help="default: the model's (outdoor)")
+    poses = parser.add_mutually_exclusive_group()
+    poses.add_argument("--poses", type=Path, help="TUM or KITTI trajectory of the clouds' frame")
+    poses.add_argument("--pose-topic", help="Odometry / PoseStamped / TF topic of the bag")
+    parser.add_argument("--minutes", type=float, default=defaults.minutes, help="fine-tuning time budget")
+    parser.add_argument("--steps", type=int, default=defaults.steps, help="fine-tuning steps at most")
+    parser.add_argument("--freeze", default=defaults.freeze, help=f"one of {', '.join(FREEZE_STRATEGIES)}")
+    parser.add_argument("--lr", type=float, default=defaults.lr)
+    parser.add_argument("--teacher", choices=TEACHERS, default=defaults.teacher,
+                        help="descriptor of the pseudo ground truth (default fpfh, SGP's bootstrap)")
+    parser.add_argument("--min-distance", type=float, help="metres between paired scans (default 2 LiDAR, 0.3 depth)")
+    parser.add_argument("--max-distance", type=float, help="metres (default 10 LiDAR, 2 depth)")
+    parser.add_argument("--max-scans", type=int, default=defaults.max_scans, help="scans read, spread over the bag")
+    parser.add_argument("--crop-voxels", type=int, default=defaults.crop_voxels, help="voxels per training crop")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, help="torch CPU threads")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted run from .DIR.adapt-work")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bars")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``dbenet adapt``; 0 adapted, 1 kept-out scores dropped, 2 bad input (message on stderr)."""
+    checks = PairCheckConfig(min_distance=args.min_distance, max_distance=args.max_distance)
+    config = AdaptConfig(bag=args.bag, out=args.out, topic=args.topic, model=args.model, preset=args.preset,
+                         poses=args.poses, pose_topic=args.pose_topic, minutes=args.minutes, steps=args.steps,
+                         device=args.device, seed=args.seed, freeze=args.freeze, lr=args.lr, teacher=args.teacher,
+                         crop_voxels=args.crop_voxels or None, max_scans=args.max_scans, threads=args.threads,
+                         resume=args.resume, progress=not args.no_progress, checks=checks)
+    try:
+        report = adapt(config)
+    except InputError as error:
+        print(f"dbenet adapt: error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(json.dumps({key: report[key] for key in ("verdict", "dropped", "recommended_model", "before", "after")}))
+    if report["dropped"]:
+        print(f"dbenet adapt: the kept-out scores dropped ({', '.join(report['dropped'])}); keep using "
+              f"{report['recommended_model']}", file=sys.stderr)
+        return EXIT_REJECTED
+    return 0

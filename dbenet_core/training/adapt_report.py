@@ -1,0 +1,131 @@
+"""Before / after of ``dbenet adapt`` on the kept-out part of the bag, and the report files.
+
+Measured for a model on the kept-out pairs and scans, against the pseudo ground truth:
+
+- inlier ratio: the share of the registration's mutual matches that the pseudo label puts within
+  the inlier distance (0.10 m indoors, 1.2 m for LiDAR, as ``model_report``);
+- success under random poses: each pair registered ``repeats`` times after re-posing the source
+  (any rotation about its centroid for depth data; a yaw and up to 5 m of horizontal shift for
+  LiDAR, DESIGN 2.5), accepted and within 15 deg / 0.3 m (indoor) or 5 deg / 2 m (LiDAR);
+- ATE (m, SE(3)-aligned) of sequential odometry over the kept-out scans of one segment.
+
+Both use the preset *without* ICP refinement so that the descriptor is what is measured: the pseudo
+trajectory is itself ICP-refined odometry with the input model, which a refined run would reproduce.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from dbenet_core.config import RefineConfig, RegistrationConfig
+from dbenet_core.geometry import invert_transform, transform_errors, transform_points
+from dbenet_core.metrics import absolute_trajectory_error, inlier_ratio
+from dbenet_core.odometry import Odometry
+from dbenet_core.registration import register
+from dbenet_core.training.model_report import INLIER_DISTANCE, SUCCESS_LIMITS
+from dbenet_core.training.adapt_inputs import BagScans
+from dbenet_core.training.pseudo_poses import LEARNED_ODOMETRY, CheckedPair, PseudoTrajectory
+
+LIDAR_MAX_SHIFT = 5.0
+ATE_TOLERANCE = 1.10
+METRICS = ("inlier_ratio", "success", "ate_m")
+
+
+def random_pose(points: np.ndarray, setting: str, rng: np.random.Generator) -> np.ndarray:
+    """A random re-posing 4 x 4 for ``points``: SO(3) about the centroid (indoor), yaw + shift (outdoor)."""
+    T = np.eye(4)
+    if setting == "indoor":
+        T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        centroid = points.mean(axis=0)
+        T[:3, 3] = centroid - T[:3, :3] @ centroid
+    else:
+        T[:3, :3] = Rotation.from_euler("z", rng.uniform(0.0, 2.0 * np.pi)).as_matrix()
+        angle, radius = rng.uniform(0.0, 2.0 * np.pi), rng.uniform(0.0, LIDAR_MAX_SHIFT)
+        T[:2, 3] = radius * np.cos(angle), radius * np.sin(angle)
+    return T
+
+
+def unrefined(config: RegistrationConfig) -> RegistrationConfig:
+    """``config`` without ICP refinement (what the before / after measures)."""
+    return config.replace(refine=dataclasses.replace(config.refine, method="none"))
+
+
+def evaluate_model(scans: BagScans, pairs: list[CheckedPair], trajectory: PseudoTrajectory,
+                   held_out: np.ndarray, config: RegistrationConfig, setting: str, repeats: int, seed: int,
+                   label: str) -> dict:
+    """Inlier ratio, success rate under random poses and odometry ATE of ``config``'s model (module docstring)."""
+    config, points = unrefined(config), scans.points
+    rng = np.random.default_rng(seed)
+    max_rotation, max_translation = SUCCESS_LIMITS[setting]
+    ratios, successes = [], []
+    for pair in tqdm([p for p in pairs for _ in range(repeats)], desc=f"evaluate {label}", unit="pair"):
+        source = points[pair.source]
+        move = random_pose(source, setting, rng)
+        truth = pair.T_target_source @ invert_transform(move)
+        result = register(transform_points(source, move), points[pair.target], config)
+        ratios.append(inlier_ratio(*result.matched_points(), truth, INLIER_DISTANCE[setting])
+                      if result.num_correspondences else 0.0)
+        rotation, translation = transform_errors(result.transformation, truth)
+        successes.append(bool(result.accepted and rotation < max_rotation and translation < max_translation))
+    ate, count = _odometry_ate(scans, trajectory, held_out, config)
+    return {"inlier_ratio": float(np.mean(ratios)) if ratios else float("nan"),
+            "success": float(np.mean(successes)) if successes else float("nan"),
+            "registrations": len(successes), "ate_m": ate, "odometry_scans": count}
+
+
+def _odometry_ate(scans: BagScans, trajectory: PseudoTrajectory, held_out: np.ndarray,
+                  config: RegistrationConfig) -> tuple[float, int]:
+    """ATE RMSE (m) of odometry over the largest kept-out segment of the pseudo trajectory."""
+    rows = np.flatnonzero(held_out[trajectory.indices])
+    if len(rows) < 2:
+        return float("nan"), 0
+    segment = np.bincount(trajectory.segments[rows]).argmax()
+    rows = rows[trajectory.segments[rows] == segment]
+    odometry = Odometry(config, LEARNED_ODOMETRY)
+    estimate = np.stack([odometry.register_frame(scans.points[trajectory.indices[row]], float(scans.stamps[trajectory.indices[row]])).pose
+                         for row in rows])
+    return float(absolute_trajectory_error(estimate, trajectory.poses[rows]).rmse), len(rows)
+
+
+def compare(before: dict, after: dict) -> list[str]:
+    """The kept-out scores that dropped: a lower inlier ratio or success rate, or an ATE over 110 %."""
+    dropped = [name for name in ("inlier_ratio", "success") if after[name] < before[name]]
+    if np.isfinite(before["ate_m"]) and not after["ate_m"] <= ATE_TOLERANCE * before["ate_m"]:
+        dropped.append("ate_m")
+    return dropped
+
+
+def _cell(value) -> str:
+    return f"{value:.4f}" if isinstance(value, float) else str(value)
+
+
+def write_report(out: Path, report: dict) -> None:
+    """``report.json`` and a human-readable ``report.md`` under ``out``."""
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    before, after = report["before"], report["after"]
+    pairs = report["pairs"]
+    lines = [f"# dbenet adapt: {report['bag']['name']}", "",
+             f"Verdict: **{report['verdict']}**. Recommended model: `{report['recommended_model']}`.", ""]
+    if report["dropped"]:
+        lines += [f"Kept-out scores that dropped: {', '.join(report['dropped'])}; the input model stays the "
+                  "recommended one.", ""]
+    lines += ["| kept-out part (last fifth of the bag) | before | after |", "|---|---|---|"]
+    lines += [f"| {name} | {_cell(before[name])} | {_cell(after[name])} |"
+              for name in (*METRICS, "registrations", "odometry_scans")]
+    lines += ["", f"Input model `{report['input_model']}`, preset {report['preset']}, pose source: "
+              f"{report['pose_source']}.",
+              f"Pairs: {pairs['candidates']} candidates, {pairs['training']} for training and {pairs['held_out']} "
+              f"kept out survived (rejected by registration {pairs['rejected_registration']}, low overlap "
+              f"{pairs['low_overlap']}, disagreeing with the trajectory {pairs['disagreeing']}, failed triplets "
+              f"{pairs['failed_triplets']} of {pairs['triplets_checked']} checked).",
+              f"Training: {report['training']['steps']} steps in {report['training']['seconds']:.0f} s, freeze "
+              f"{report['training']['freeze']}, lr {report['training']['lr']}.",
+              "", "Inlier ratio and success: RANSAC without ICP refinement after a random re-posing of the source; "
+              "ATE: sequential odometry without refinement against the pseudo ground truth (m).", ""]
+    (out / "report.md").write_text("\n".join(lines))

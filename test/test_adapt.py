@@ -1,0 +1,121 @@
+"""``dbenet adapt`` on tiny synthetic bags: a real adaptation (a few steps) and every bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dbenet_core.cli import main as dbenet
+from dbenet_core.config import DescriptorConfig, preset
+from dbenet_core.registration import register
+from dbenet_core.synthetic import generate_drive
+from msg_tools.bags import BagWriter
+from msg_tools.messages import jazzy_typestore
+from msg_tools.pointcloud2 import encode_pointcloud2
+from msg_tools.poses import pose_stamped
+
+# A sparse 16-beam sensor, 2 m between scans: about 4,000 points a scan keep registration fast.
+SENSOR = {"num_beams": 16, "elevation_max_deg": 15.0, "elevation_min_deg": -15.0, "azimuth_resolution_deg": 1.0,
+          "rate_hz": 5.0, "sensor_height": 1.0, "max_range": 60.0}
+FAST = ["--steps", "2", "--crop-voxels", "300", "--threads", "1", "--no-progress"]
+START_NS = 10**9
+
+
+def write_bag(path: Path, scans: list[np.ndarray], poses: np.ndarray | None = None, pose_offset_s: float = 0.0,
+              clouds: bool = True) -> Path:
+    """Scans on /points (frame lidar) at 0.2 s steps; poses on /pose (PoseStamped) shifted by ``pose_offset_s``."""
+    store = jazzy_typestore()
+    with BagWriter(path) as bag:
+        for index, scan in enumerate(scans):
+            stamp = START_NS + index * 200_000_000
+            if clouds:
+                bag.write("/points", encode_pointcloud2(scan[:, :3], stamp_ns=stamp, frame_id="lidar", flavour=store),
+                          stamp)
+            if poses is not None:
+                pose_stamp = stamp + round(pose_offset_s * 1e9)
+                bag.write("/pose", pose_stamped(poses[index], stamp_ns=pose_stamp, frame_id="world", flavour=store),
+                          pose_stamp)
+    return path
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return generate_drive(num_scans=10, seed=3, **SENSOR)
+
+
+@pytest.fixture(scope="module")
+def adapted(drive, tmp_path_factory):
+    """One adaptation of the drive bag: (exit code, output folder, work folder parent)."""
+    root = tmp_path_factory.mktemp("adapt")
+    bag = write_bag(root / "drive", drive.scans)
+    code = dbenet(["adapt", str(bag), "--out", str(root / "adapted"), *FAST])
+    return code, root / "adapted", root
+
+
+def test_adapt_writes_a_model_that_register_loads(adapted, drive):
+    code, out, root = adapted
+    assert code in (0, 1)
+    assert sorted(p.name for p in out.iterdir()) == ["curves.png", "model.json", "model.safetensors", "report.json",
+                                                     "report.md"]
+    assert [p.name for p in root.iterdir() if p.name.startswith(".")] == []
+    config = preset("outdoor").replace(descriptor=DescriptorConfig(model=str(out / "model.safetensors"), threads=1))
+    truth = np.linalg.inv(drive.poses[0]) @ drive.poses[1]
+    result = register(drive.scans[1][:, :3], drive.scans[0][:, :3], config, prior=truth)
+    assert result.num_correspondences > 0 and np.isfinite(result.transformation).all()
+
+
+def test_adapt_report_and_provenance(adapted):
+    code, out, root = adapted
+    report = json.loads((out / "report.json").read_text())
+    for part in ("before", "after"):
+        assert set(report[part]) >= {"inlier_ratio", "success", "ate_m", "registrations", "odometry_scans"}
+        assert report[part]["registrations"] > 0
+    assert report["pairs"]["training"] >= 4 and report["pairs"]["held_out"] >= 1
+    assert report["training"]["steps"] == 2
+    assert (code == 1) == bool(report["dropped"]) == (report["recommended_model"] == "outdoor")
+    assert "before" in (out / "report.md").read_text()
+    provenance = json.loads((out / "model.json").read_text())["provenance"]
+    assert provenance["bag"]["name"] == "drive" and len(provenance["bag"]["sha256"]) == 64
+    assert provenance["topic"] == "/points" and provenance["steps"] == 2
+    assert provenance["pairs"] == {"training": report["pairs"]["training"], "held_out": report["pairs"]["held_out"]}
+    assert str(root) not in (out / "model.json").read_text()
+
+
+def _refused(tmp_path: Path, bag: Path, *extra: str, capsys) -> str:
+    out = tmp_path / "out"
+    assert dbenet(["adapt", str(bag), "--out", str(out), *FAST, *extra]) == 2
+    assert not out.exists() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    return capsys.readouterr().err
+
+
+def test_no_pointcloud_topic(tmp_path, drive, capsys):
+    bag = write_bag(tmp_path / "poses_only", drive.scans, drive.poses, clouds=False)
+    assert "no sensor_msgs/PointCloud2 topic" in _refused(tmp_path, bag, capsys=capsys)
+
+
+def test_too_few_scans(tmp_path, drive, capsys):
+    bag = write_bag(tmp_path / "short", drive.scans[:4])
+    assert "4 usable clouds" in _refused(tmp_path, bag, capsys=capsys)
+
+
+def test_sensor_that_does_not_move(tmp_path, drive, capsys):
+    bag = write_bag(tmp_path / "parked", [drive.scans[0]] * 10)
+    assert "needs a sensor that moves" in _refused(tmp_path, bag, capsys=capsys)
+
+
+def test_pose_topic_without_overlap_in_time(tmp_path, drive, capsys):
+    bag = write_bag(tmp_path / "late_poses", drive.scans, drive.poses, pose_offset_s=1000.0)
+    assert "no overlap in time" in _refused(tmp_path, bag, "--pose-topic", "/pose", capsys=capsys)
+
+
+def test_trajectory_failing_its_checks(tmp_path, drive, capsys):
+    wrong = drive.poses.copy()
+    wrong[:, :3, 3] = drive.poses[:, :3, 3] * 1.5
+    poses = tmp_path / "poses.txt"
+    np.savetxt(poses, wrong[:, :3, :].reshape(len(wrong), 12))
+    bag = write_bag(tmp_path / "drive", drive.scans)
+    error = _refused(tmp_path, bag, "--poses", str(poses), capsys=capsys)
+    assert "fails its checks almost everywhere" in error and "candidate pairs survived" in error

@@ -1,4 +1,4 @@
-"""The ``dbenet`` command line: ``register``, ``eval 3dmatch|kitti|pairs``, ``train``, ``synth``.
+"""The ``dbenet`` command line: ``register``, ``eval 3dmatch|kitti|pairs``, ``train``, ``synth``, ``adapt``.
 
 Thin: parse, call the library, print. Exit codes of ``register``: 0 accepted, 1 rejected (the
 reason is printed), 2 unusable input (one-line reason on stderr). ``train`` and ``synth`` live in
@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 LAZY_SUBCOMMANDS = {
     "train": ("dbenet_core.training.cli", "train or fine-tune a descriptor network"),
     "synth": ("dbenet_core.synthetic.cli", "generate synthetic indoor fragments or outdoor drives"),
+    "adapt": ("dbenet_core.training.adapt", "fine-tune the descriptor on a robot's own unlabelled bag"),
 }
 EXIT_ACCEPTED = 0
 

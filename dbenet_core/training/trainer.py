@@ -45,7 +45,7 @@ from dbenet_core.model import FREEZE_STRATEGIES, ModelConfig, build_model, prepa
 from dbenet_core.training.loss import ContrastiveLossConfig, LossTerms, distillation_loss, hardest_contrastive_loss
 from dbenet_core.training.metrics_log import MetricsLog
 
-DatasetKind = Literal["threedmatch", "kitti"]
+DatasetKind = Literal["threedmatch", "kitti", "bag"]
 PresetName = Literal["indoor", "outdoor"]
 InitKind = Literal["imfnet", "fcgf", "own"]
 STATE_FILE = "training_state.pt"
@@ -103,8 +103,8 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise :class:`TrainingError` naming the first inconsistent option."""
-        if self.dataset not in ("threedmatch", "kitti"):
-            raise TrainingError(f"unknown dataset {self.dataset!r}; expected 'threedmatch' or 'kitti'")
+        if self.dataset not in ("threedmatch", "kitti", "bag"):
+            raise TrainingError(f"unknown dataset {self.dataset!r}; expected 'threedmatch', 'kitti' or 'bag'")
         if self.preset not in ("indoor", "outdoor"):
             raise TrainingError(f"unknown config {self.preset!r}; expected 'indoor' or 'outdoor'")
         if self.steps < 1 or self.batch < 1 or self.checkpoint_every < 1:
@@ -168,7 +168,10 @@ def model_config_for(preset: PresetName, variant: str) -> ModelConfig:
 
 
 def build_datasets(config: TrainConfig, voxel_size: float) -> tuple[PairDataset, PairDataset | None]:
-    """Training and (optional) validation pairs; validation uses the same augmentation with epoch 0."""
+    """Training and (optional) validation pairs; validation uses the same augmentation with epoch 0.
+    ``bag`` pairs are built by ``dbenet adapt`` and handed to :func:`train` directly."""
+    if config.dataset == "bag":
+        raise TrainingError("dataset 'bag' has no root layout: its pairs come from dbenet adapt (train(datasets=...))")
     augment_for = AugmentConfig.indoor if config.preset == "indoor" else AugmentConfig.outdoor
     augment = augment_for(voxel_size=voxel_size, crop_voxels=config.crop_voxels)
 
@@ -344,8 +347,10 @@ def _teacher(config: TrainConfig) -> torch.nn.Module | None:
     return teacher.eval()
 
 
-def train(config: TrainConfig) -> TrainResult:
-    """Run (or resume) one training; returns the final step, loss, validation and model path."""
+def train(config: TrainConfig, datasets: tuple[PairDataset, PairDataset | None] | None = None) -> TrainResult:
+    """Run (or resume) one training; returns the final step, loss, validation and model path.
+
+    ``datasets`` (training, optional validation) replaces the pairs read from ``config.root``."""
     config.validate()
     if config.threads is not None:
         torch.set_num_threads(config.threads)
@@ -360,7 +365,7 @@ def train(config: TrainConfig) -> TrainResult:
         raise TrainingError(f"--resume: no {STATE_FILE} under {out}")
     else:
         (model, report), state = build_training_model(config), None
-    train_set, val_set = build_datasets(config, model.config.voxel_size)
+    train_set, val_set = datasets if datasets is not None else build_datasets(config, model.config.voxel_size)
     per_epoch = steps_per_epoch(len(train_set), config.batch, process.world_size)
     optimizer = _optimizer(config, [p for p in model.parameters() if p.requires_grad])
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.gamma)

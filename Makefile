@@ -24,7 +24,7 @@ test: $(STAMP) system-deps
 	$(PY) -m pytest test -q -p no:cacheprovider
 
 bench: $(STAMP) system-deps
-	$(PY) -m pip install --quiet "small-gicp>=1.0.1" "kiss-icp>=1.3.0"
+	$(PY) -m pip install --quiet "kiss-icp>=1.3.0"
 	$(PY) bench/compare.py
 
 clean-venv:

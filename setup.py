@@ -21,7 +21,7 @@ setup(
         (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
     ],
     install_requires=["setuptools"],
-    extras_require={"bench": ["small-gicp>=1.0.1", "kiss-icp>=1.3.0"]},
+    extras_require={"bench": ["kiss-icp>=1.3.0"]},
     zip_safe=False,
     entry_points={
         "console_scripts": [

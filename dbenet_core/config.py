@@ -149,12 +149,65 @@ class GateConfig:
     max_rotation_deg: float = math.inf
 
 
+TrackingMode = Literal["hybrid", "learned"]
+
+
 @dataclass
 class OdometryConfig:
-    """Sequential odometry (:class:`dbenet_core.odometry.Odometry`): after
-    ``max_consecutive_rejections`` rejected scans in a row the next scan re-initialises it."""
+    """Sequential odometry (:class:`dbenet_core.odometry.Odometry`); metres, degrees, seconds.
 
+    ``tracking``: ``hybrid`` tracks every scan with ICP against a local map of keyframes
+    (:mod:`dbenet_core.tracking`) and runs the learned global registration at start-up, on
+    keyframes (every ``keyframe_distance`` m or ``keyframe_seconds`` s) as a check against the
+    previous keyframe, and when tracking fails; ``learned`` registers every scan globally.
+
+    Tracking: scans downsampled to ``tracking_voxel`` m (the source) and the map to half of it;
+    the map holds the last ``map_keyframes`` keyframes. The ICP correspondence distance is 3 sigma
+    of KISS-ICP's adaptive threshold, starting at ``initial_threshold`` m; motions below
+    ``min_motion`` m do not update it. A tracked scan fails when fewer than ``min_fitness`` of its
+    points find a map point, the inlier RMSE exceeds ``max_rmse`` m, the smallest eigenvalue of the
+    translation (or rotation) information is below ``min_information_ratio`` of the largest (a
+    corridor or open field where ICP slides), or the estimate moves more than ``max_correction``
+    m / ``max_correction_deg`` from the prior.
+
+    Checks: a keyframe's global estimate that differs from the tracker by more than
+    ``check_tolerance`` m or ``check_tolerance_deg`` is a WARN and corrects the pose.
+
+    Streams: the constant-velocity prior extrapolates at most ``max_prior_seconds``; after a longer
+    gap the scan is registered without a prior. ``reinitialize_on_frame_change``: a new
+    frame_id is a new sensor. After ``max_consecutive_rejections`` failed scans in a row the next
+    scan starts a new segment.
+    """
+
+    tracking: TrackingMode = "hybrid"
+    tracking_voxel: float = 1.0
+    map_keyframes: int = 5
+    keyframe_distance: float = 5.0
+    keyframe_seconds: float = 2.0
+    initial_threshold: float = 2.0
+    min_motion: float = 0.1
+    icp_iterations: int = 20
+    threads: int = 1
+    min_fitness: float = 0.5
+    max_rmse: float = 0.6
+    min_information_ratio: float = 1e-3
+    max_correction: float = 1.0
+    max_correction_deg: float = 5.0
+    check_tolerance: float = 0.3
+    check_tolerance_deg: float = 1.0
+    max_prior_seconds: float = 0.5
+    reinitialize_on_frame_change: bool = True
     max_consecutive_rejections: int = 5
+
+    def __post_init__(self) -> None:
+        if self.tracking not in ("hybrid", "learned"):
+            raise ValueError(f"odometry.tracking must be 'hybrid' or 'learned', got {self.tracking!r}")
+        for name in ("tracking_voxel", "keyframe_distance", "keyframe_seconds", "initial_threshold",
+                     "max_rmse", "max_prior_seconds"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"odometry.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("map_keyframes", "icp_iterations", "threads", "max_consecutive_rejections"):
+            _check_optional_count(f"odometry.{name}", getattr(self, name))
 
 
 @dataclass

@@ -11,7 +11,9 @@ import pytest
 from dbenet_core.cli import main as dbenet
 from dbenet_core.config import DescriptorConfig, preset
 from dbenet_core.registration import register
+from dbenet_core.geometry import rotation_to_quaternion
 from dbenet_core.synthetic import generate_drive
+from dbenet_core.training.adapt_inputs import poses_at_scans, read_pose_file, read_pose_topic, read_scans
 from msg_tools.bags import BagWriter
 from msg_tools.messages import jazzy_typestore
 from msg_tools.pointcloud2 import encode_pointcloud2
@@ -82,6 +84,19 @@ def test_adapt_report_and_provenance(adapted):
     assert provenance["topic"] == "/points" and provenance["steps"] == 2
     assert provenance["pairs"] == {"training": report["pairs"]["training"], "held_out": report["pairs"]["held_out"]}
     assert str(root) not in (out / "model.json").read_text()
+
+
+def test_pose_sources_give_the_trajectory_at_the_scans(tmp_path, drive):
+    bag = write_bag(tmp_path / "posed", drive.scans, drive.poses)
+    scans = read_scans(bag, None, voxel_size=0.3, max_scans=300, min_scans=10)
+    kitti, tum = tmp_path / "kitti.txt", tmp_path / "tum.txt"
+    np.savetxt(kitti, drive.poses[:, :3, :].reshape(len(drive.poses), 12))
+    np.savetxt(tum, [[stamp, *pose[:3, 3], *rotation_to_quaternion(pose[:3, :3])]
+                     for stamp, pose in zip(scans.stamps, drive.poses)])
+    for trajectory in (read_pose_topic(bag, "/pose", scans.frame_id), read_pose_file(kitti), read_pose_file(tum)):
+        indices, poses = poses_at_scans(trajectory, scans)
+        assert indices.tolist() == list(range(10))
+        np.testing.assert_allclose(poses, drive.poses, atol=1e-6)
 
 
 def _refused(tmp_path: Path, bag: Path, *extra: str, capsys) -> str:

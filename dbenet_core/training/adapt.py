@@ -12,7 +12,8 @@
    (:mod:`~dbenet_core.training.adapt_report`).
 
 Everything is written into ``.<DIR>.adapt-work`` next to ``DIR`` and moved into place at the end, so
-``DIR`` is either complete or absent; ``--resume`` continues an interrupted run from that folder.
+``DIR`` is either complete or absent; ``--resume`` continues an interrupted fine-tuning from that
+folder's checkpoint (the pseudo poses and the before measurement are computed again, deterministically).
 Exit codes: 0 adapted, 1 the kept-out scores dropped (the input model stays the recommended one),
 2 bad input.
 """
@@ -282,7 +283,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     poses = parser.add_mutually_exclusive_group()
     poses.add_argument("--poses", type=Path, help="TUM or KITTI trajectory of the clouds' frame")
     poses.add_argument("--pose-topic", help="Odometry / PoseStamped / TF topic of the bag")
-    parser.add_argument("--minutes", type=float, default=defaults.minutes, help="fine-tuning time budget")
+    parser.add_argument("--minutes", type=float, default=defaults.minutes,
+                        help="time budget of the fine-tuning (reading, pseudo poses and before / after come on top)")
     parser.add_argument("--steps", type=int, default=defaults.steps, help="fine-tuning steps at most")
     parser.add_argument("--freeze", default=defaults.freeze, help=f"one of {', '.join(FREEZE_STRATEGIES)}")
     parser.add_argument("--lr", type=float, default=defaults.lr)

@@ -24,9 +24,14 @@ bag (``--gt-topic``, default /kitti/ground_truth/pose as kitti2bag writes it), m
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import shutil
+import signal
 import sys
+import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -38,13 +43,14 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from dbenet_core.config import RegistrationConfig
-from dbenet_core.datasets.kitti import read_calib, read_poses, velo_poses_from_camera
+from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError, report_input_error
-from dbenet_core.odometry import Odometry
+from dbenet_core.features import set_torch_threads
 from dbenet_core.registration import RegistrationError
-from dbenet_ros.outputs import DIAGNOSTICS, OutputBuilder, OutputOptions, step_status, step_values
-from dbenet_ros.params import DEFAULT_PRESET, NODE_PARAMETERS, check_node_values, registration_config
+from dbenet_ros.ground_truth import ground_truth_from_bag, ground_truth_from_file
+from dbenet_ros.outputs import DIAGNOSTICS, OutputOptions
+from dbenet_ros.params import DEFAULT_PRESET, NodeParameters, node_parameters
+from dbenet_ros.sequential import SequentialStep
 from dbenet_ros.trajectory import (
     Trajectory,
     ground_truth_at,
@@ -54,13 +60,12 @@ from dbenet_ros.trajectory import (
     write_kitti,
     write_tum,
 )
-from msg_tools.bags import BagError, BagWriter, MalformedCloud, count_messages, iter_messages, iter_pointclouds
-from msg_tools.messages import stamp_ns_of
-from msg_tools.poses import pose_msg_to_matrix
+from msg_tools.bags import BagError, BagWriter, MalformedCloud, ReadReport, count_messages, iter_pointclouds
 
-GROUND_TRUTH_TOPIC = "/kitti/ground_truth/pose"
+OUTPUT_NAMES = ("bag", "trajectory_tum.txt", "trajectory_kitti.txt", "trajectory.png", "metrics.json")
+SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 NODE_SECTION = "dbenet_register"
-DEFAULT_MAX_REJECTIONS = next(spec.default for spec in NODE_PARAMETERS if spec.name == "max_consecutive_rejections")
+DEFAULT_MAX_REJECTIONS = OdometryConfig().max_consecutive_rejections
 
 
 class ReplayError(InputError):
@@ -99,22 +104,6 @@ def load_params_file(path: Path | str) -> dict[str, Any]:
         raise ReplayError(f"{path}: not a dbenet_register parameters file ({type(err).__name__}: {err})") from err
 
 
-def ground_truth_from_bag(bag: Path, topic: str) -> Trajectory | None:
-    """Poses (PoseStamped, header stamps) of ``topic``, or None when the bag lacks it."""
-    try:
-        messages = list(iter_messages(bag, [topic]))
-    except BagError:
-        return None
-    stamps = [stamp_ns_of(msg.header) for _, _, _, msg in messages]
-    return Trajectory.of(stamps, [pose_msg_to_matrix(msg.pose) for _, _, _, msg in messages]) if messages else None
-
-
-def ground_truth_from_file(poses_path: Path, calib_path: Path | None) -> np.ndarray:
-    """KITTI poses ``[T, 4, 4]``; camera-0 poses become velodyne poses when ``calib_path`` is given."""
-    poses = read_poses(poses_path)
-    return poses if calib_path is None else velo_poses_from_camera(poses, read_calib(calib_path)["Tr"])
-
-
 def parse_parameter(text: str) -> tuple[str, Any]:
     """``"NAME:=VALUE"`` -> (NAME, VALUE parsed as YAML, as ``ros2 run ... -p`` does)."""
     name, separator, value = text.partition(":=")
@@ -136,6 +125,26 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
+def prepare_out_dir(out_dir: Path, overwrite: bool = False) -> None:
+    """Check and create the output folder before any work: ReplayError for a file, a folder that
+    cannot be written, or a non-empty folder without ``overwrite`` (which removes only replay's
+    own outputs, :data:`OUTPUT_NAMES`, and keeps anything else)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ReplayError(f"--out {out_dir} is a file, not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise ReplayError(f"--out {out_dir} already exists and is not empty; pass --overwrite to replace "
+                              "the replay outputs in it")
+        for name in OUTPUT_NAMES:
+            target = out_dir / name
+            shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out_dir).close()
+    except OSError as err:
+        raise ReplayError(f"--out {out_dir} cannot be written: {err.strerror or err}") from err
+
+
 def replay(
     bag: Path | str,
     out_dir: Path | str,
@@ -143,92 +152,114 @@ def replay(
     *,
     topic: str | None = None,
     max_consecutive_rejections: int = DEFAULT_MAX_REJECTIONS,
+    odometry: OdometryConfig | None = None,
     output_options: OutputOptions = OutputOptions(),
     ground_truth_poses: np.ndarray | None = None,
-    ground_truth_topic: str = GROUND_TRUTH_TOPIC,
+    ground_truth_topic: str | None = None,
+    ground_truth_frame: str | None = None,
     start: int | None = None,
     end: int | None = None,
     every: int = 1,
+    overwrite: bool = False,
+    stop: threading.Event | None = None,
 ) -> ReplayResult:
     """Register every selected cloud of ``bag`` sequentially and write the outputs into ``out_dir``.
 
-    ``ground_truth_poses`` ([T, 4, 4], one per cloud of the topic in bag order, before selection)
-    take precedence over the bag's ``ground_truth_topic``. A malformed or unusable cloud is refused
-    (an ERROR diagnostic, counted in ``refused``) and the replay goes on, as in the live node.
-    Raises BagError / ReplayError on bad input.
+    Everything that can be checked is checked before the work: ``out_dir`` (:func:`prepare_out_dir`),
+    the selection, and the ground truth: ``ground_truth_poses`` ([T, 4, 4], one per cloud of the
+    topic in bag order, before selection) must cover the selection; else the bag's
+    ``ground_truth_topic`` or ``/tf`` child ``ground_truth_frame`` (:mod:`dbenet_ros.ground_truth`).
+    A malformed or unusable cloud (the InputError family) is refused (an ERROR diagnostic, counted
+    in ``refused``) and the replay goes on, as in the live node; any other exception is a bug and
+    propagates. A damaged bag is read as far as it can be (``metrics["bag_damage"]``). The outputs
+    for the clouds processed are written in every case: at the end, when ``stop`` is set (checked
+    before each cloud), when the bag cannot be read further, and before a bug's exception propagates.
+    Raises BagError / ReplayError / GroundTruthError on bad input found before the work.
+
+    ``odometry`` (default: :class:`OdometryConfig` with ``max_consecutive_rejections``) chooses the
+    tracking mode; each cloud goes through :class:`dbenet_ros.sequential.SequentialStep`, the node's
+    per-scan step, with the keyframe checks in line (deterministic). A stamp that does not advance
+    is refused and counted.
     """
     bag, out_dir = Path(bag), Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    clouds = iter_pointclouds(bag, topic, start, end, every, on_error="report")
+    odometry = odometry or OdometryConfig(max_consecutive_rejections=max_consecutive_rejections)
+    prepare_out_dir(out_dir, overwrite)
+    report = ReadReport()
+    clouds = iter_pointclouds(bag, topic, start, end, every, on_error="report", report=report)
     first = next(clouds, None)
     if first is None:
         raise ReplayError(f"{bag}: no cloud selected (start={start}, end={end}, every={every})")
-    total = len(range(*slice(start, end, every).indices(count_messages(bag, first.topic))))
-    odometry = Odometry(config, max_consecutive_rejections)
+    selected = range(*slice(start, end, every).indices(count_messages(bag, first.topic)))
+    if ground_truth_poses is not None and len(ground_truth_poses) < selected[-1] + 1:
+        raise ReplayError(f"--gt has {len(ground_truth_poses)} poses, the selection reaches cloud {selected[-1]} "
+                          f"of {first.topic}: one pose per cloud is needed")
+    in_bag = None if ground_truth_poses is not None else ground_truth_from_bag(
+        bag, first.frame_id, ground_truth_topic, ground_truth_frame)
     counts, latencies, stamps, poses, indices = ReplayCounts(), [], [], [], []
-    with BagWriter(out_dir / "bag") as writer:
-        outputs = OutputBuilder(output_options, flavour=writer.typestore)
-        selected_indices = range(*slice(start, end, every).indices(10**12))
-        progress = tqdm(zip(selected_indices, chain([first], clouds)), total=total, desc="replay", unit="scan")
-        for index, cloud in progress:
-            counts.frames += 1
-            started = time.perf_counter()
-            refusal = cloud.error if isinstance(cloud, MalformedCloud) else None
-            if refusal is None:
-                try:
-                    step = odometry.register_frame(cloud.cloud.xyz, cloud.stamp_ns * 1e-9)
-                except RegistrationError as err:
-                    refusal = str(err)
-                except Exception as err:  # noqa: BLE001 - like the node: one frame's failure must not end the run
-                    refusal = f"registration failed: {type(err).__name__}: {err}"
-            if refusal is not None:
-                counts.refused += 1
-                counts.refused_reasons.append(f"cloud {index}: {refusal}")
-                writer.write(DIAGNOSTICS, outputs.diagnostics("ERROR", f"input refused: {refusal}", {}, cloud.stamp_ns),
-                             cloud.stamp_ns)
-                continue
-            latencies.append(time.perf_counter() - started)
-            counts.accepted += int(step.accepted and step.result is not None)
-            counts.rejected += int(step.result is not None and not step.accepted)
-            counts.reinitialisations += int(step.reinitialized)
-            messages = outputs.odometry_step(step, cloud.cloud.xyz, cloud.stamp_ns, cloud.frame_id)
-            level, text = step_status(step, max_consecutive_rejections)
-            messages[DIAGNOSTICS] = outputs.diagnostics(level, text, step_values(step), cloud.stamp_ns)
-            for name, msg in messages.items():
-                writer.write(name if name.startswith("/") else f"/{name}", msg, cloud.stamp_ns)
-            if step.accepted or step.reinitialized:
-                stamps.append(cloud.stamp_ns)
-                poses.append(step.pose)
-                indices.append(index)
-    trajectory = Trajectory.of(stamps, poses)
-    truth, truth_source = _ground_truth(bag, trajectory, indices, ground_truth_poses, ground_truth_topic)
-    metrics = {
-        "bag": str(bag),
-        "topic": first.topic,
-        "counts": counts.__dict__,
-        "latency": latency_figures(latencies),
-        "ground_truth": truth_source,
-        "config": config.to_dict(),
-        "max_consecutive_rejections": max_consecutive_rejections,
-    }
-    if truth is not None and len(trajectory) >= 2:
-        metrics.update(trajectory_errors(trajectory.poses, truth))
-    _write_outputs(out_dir, trajectory, truth, metrics)
+    stopped = None
+    try:
+        with BagWriter(out_dir / "bag") as writer:
+            sequential = SequentialStep.offline(config, odometry, output_options, writer.typestore)
+            selected_indices = range(*slice(start, end, every).indices(10**12))
+            progress = tqdm(zip(selected_indices, chain([first], clouds)), total=len(selected), desc="replay", unit="scan")
+            try:
+                for index, cloud in progress:
+                    if stop is not None and stop.is_set():
+                        stopped = f"interrupted before cloud {index}"
+                        break
+                    counts.frames += 1
+                    started = time.perf_counter()
+                    refusal = cloud.error if isinstance(cloud, MalformedCloud) else None
+                    report = None
+                    if refusal is None:
+                        try:
+                            report = sequential.process(cloud.cloud.xyz, cloud.stamp_ns, cloud.frame_id, cloud.cloud.time)
+                        except InputError as err:
+                            refusal = str(err)
+                    if report is not None and report.step.refused:  # a stamp that does not advance
+                        refusal = report.step.reason
+                    if refusal is not None:
+                        counts.refused += 1
+                        counts.refused_reasons.append(f"cloud {index}: {refusal}")
+                        report = report or sequential.refuse(refusal)
+                        writer.write(DIAGNOSTICS, sequential.diagnostics(report, cloud.stamp_ns), cloud.stamp_ns)
+                        continue
+                    latencies.append(time.perf_counter() - started)
+                    step = report.step
+                    counts.accepted += int(step.accepted and step.motion is not None)
+                    counts.rejected += int(not (step.accepted or step.reinitialized))
+                    counts.reinitialisations += int(step.reinitialized)
+                    messages = {**report.messages, DIAGNOSTICS: sequential.diagnostics(report, cloud.stamp_ns)}
+                    for name, msg in messages.items():
+                        writer.write(name if name.startswith("/") else f"/{name}", msg, cloud.stamp_ns)
+                    if step.accepted or step.reinitialized:
+                        stamps.append(cloud.stamp_ns)
+                        poses.append(step.pose)
+                        indices.append(index)
+            except BagError as err:
+                stopped = f"the bag could not be read further: {err}"
+    finally:
+        trajectory = Trajectory.of(stamps, poses)
+        if ground_truth_poses is not None:
+            truth, truth_source = ground_truth_poses[indices], "file"
+        else:
+            truth = None if in_bag is None else ground_truth_at(trajectory.stamps_ns, in_bag[0])
+            truth_source = None if truth is None else in_bag[1]
+        metrics = {
+            "bag": str(bag),
+            "topic": first.topic,
+            "counts": counts.__dict__,
+            "stopped": stopped,
+            "bag_damage": report.to_dict(),
+            "latency": latency_figures(latencies),
+            "ground_truth": truth_source,
+            "config": config.to_dict(),
+            "odometry": dataclasses.asdict(odometry),
+        }
+        if truth is not None and len(trajectory) >= 2:
+            metrics.update(trajectory_errors(trajectory.poses, truth))
+        _write_outputs(out_dir, trajectory, truth, metrics)
     return ReplayResult(trajectory, counts, latencies, metrics)
-
-
-def _ground_truth(
-    bag: Path, trajectory: Trajectory, indices: list[int], poses: np.ndarray | None, topic: str
-) -> tuple[np.ndarray | None, str | None]:
-    if poses is not None:
-        if indices and max(indices) >= len(poses):
-            raise ReplayError(f"ground truth has {len(poses)} poses, the bag's cloud {max(indices)} has none")
-        return poses[indices], "file"
-    in_bag = ground_truth_from_bag(bag, topic)
-    if in_bag is None:
-        return None, None
-    matched = ground_truth_at(trajectory.stamps_ns, in_bag)
-    return matched, (f"bag topic {topic}" if matched is not None else None)
 
 
 def _write_outputs(out_dir: Path, trajectory: Trajectory, truth: np.ndarray | None, metrics: dict[str, Any]) -> None:
@@ -243,7 +274,8 @@ def _write_outputs(out_dir: Path, trajectory: Trajectory, truth: np.ndarray | No
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="replay", description=__doc__.split("\n\n")[0])
     parser.add_argument("bag", type=Path, help="rosbag2 directory (sqlite3 / mcap) or ROS 1 .bag file")
-    parser.add_argument("--out", type=Path, required=True, help="output folder (its bag/ must not exist)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (new or empty, see --overwrite)")
+    parser.add_argument("--overwrite", action="store_true", help="replace the replay outputs of a non-empty --out")
     parser.add_argument("--topic", help="PointCloud2 topic (default: the bag's only one)")
     parser.add_argument("--params-file", type=Path, help="dbenet_register parameters YAML (as for the node)")
     parser.add_argument("--preset", help=f"registration preset (default: the params file's, else {DEFAULT_PRESET})")
@@ -253,59 +285,77 @@ def _parser() -> argparse.ArgumentParser:
                         help="set a node parameter, e.g. -p voxel_size:=0.5 -p refine:=point_to_plane")
     parser.add_argument("--gt", type=Path, help="KITTI poses file, one pose per cloud of the topic")
     parser.add_argument("--calib", type=Path, help="KITTI calib.txt: --gt holds camera-0 poses, use its Tr")
-    parser.add_argument("--gt-topic", default=GROUND_TRUTH_TOPIC, help="PoseStamped ground-truth topic in the bag")
+    parser.add_argument("--gt-topic", help="ground-truth PoseStamped / PoseWithCovarianceStamped / Odometry topic "
+                        "of the bag (default: /kitti/ground_truth/pose when present)")
+    parser.add_argument("--gt-frame", help="ground truth from /tf: the child frame whose pose it is (e.g. base_link), "
+                        "moved to the clouds' frame through /tf_static")
     parser.add_argument("--start", type=int, help="first cloud index")
     parser.add_argument("--end", type=int, help="cloud index to stop before")
     parser.add_argument("--every", type=int, default=1, help="use every K-th cloud")
     return parser
 
 
-def config_from_options(options: argparse.Namespace) -> tuple[RegistrationConfig, dict[str, Any]]:
-    """Registration configuration and node parameters from a params file and command-line overrides."""
+def config_from_options(options: argparse.Namespace) -> NodeParameters:
+    """The node's parameters (checked as the node checks them) from a params file and command-line overrides."""
     values = load_params_file(options.params_file) if options.params_file else {}
     overrides = {"model": options.model, "descriptor": options.descriptor}
     values.update({name: value for name, value in overrides.items() if value is not None})
     values.update(parse_parameter(text) for text in options.param)
     preset = options.preset or values.pop("preset", DEFAULT_PRESET)
     values.pop("preset", None)
-    node_names = {spec.name for spec in NODE_PARAMETERS} | {"use_sim_time"}
-    node_values = {name: values.pop(name) for name in list(values) if name in node_names}
-    node_values.pop("use_sim_time", None)
-    return registration_config(preset, values), check_node_values(node_values)
+    values.pop("use_sim_time", None)
+    return node_parameters(preset, values)
 
 
-def output_options(node_values: dict[str, Any]) -> OutputOptions:
-    """The outputs the node would publish with these node parameters (defaults of NODE_PARAMETERS).
+def output_options(parameters: NodeParameters) -> OutputOptions:
+    """The outputs the node would publish with these parameters.
 
     ``publish_aligned`` is not honoured (replay never writes the aligned cloud) and
     ``max_input_points`` does not apply (the bag's clouds are read whole)."""
-    settings = {spec.name: node_values.get(spec.name, spec.default) for spec in NODE_PARAMETERS}
-    return OutputOptions(odom_frame=settings["odom_frame"], base_frame=settings["base_frame"],
-                         markers=settings["publish_markers"], aligned=False, tf=settings["publish_tf"],
-                         max_markers=settings["max_markers"])
+    return dataclasses.replace(parameters.outputs, aligned=False)
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns 0 on success, 2 on bad input (bag, parameter, file)."""
+    """Command line entry point; returns 0 on success, 2 on bad input (bag, parameter, file, --out),
+    130 / 143 after SIGINT / SIGTERM (which stop the replay after the cloud in progress; the outputs
+    for the clouds processed are written, the output bag closed)."""
     options = _parser().parse_args(args)
+    stop, received = threading.Event(), []
+
+    def request_stop(number: int, _frame: Any) -> None:
+        received.append(number)
+        stop.set()
+
+    previous = {number: signal.signal(number, request_stop) for number in SIGNAL_EXIT_CODES}
     try:
-        config, node_values = config_from_options(options)
+        parameters = config_from_options(options)
+        set_torch_threads(parameters.registration.descriptor.threads)  # once, before any torch work
         truth = None if options.gt is None else ground_truth_from_file(options.gt, options.calib)
         result = replay(
-            options.bag, options.out, config, topic=options.topic,
-            max_consecutive_rejections=node_values.get("max_consecutive_rejections", DEFAULT_MAX_REJECTIONS),
-            output_options=output_options(node_values), ground_truth_poses=truth,
-            ground_truth_topic=options.gt_topic, start=options.start, end=options.end, every=options.every,
+            options.bag, options.out, parameters.registration, topic=options.topic,
+            odometry=parameters.odometry,
+            output_options=output_options(parameters), ground_truth_poses=truth,
+            ground_truth_topic=options.gt_topic, ground_truth_frame=options.gt_frame, start=options.start,
+            end=options.end, every=options.every, overwrite=options.overwrite, stop=stop,
         )
     except InputError as err:
         return report_input_error("replay", err)
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
     counts, metrics = result.counts, result.metrics
+    damage = metrics["bag_damage"]
+    for note in damage["notes"]:
+        print(f"replay: warning: {note}", file=sys.stderr)
     summary = (f"replay: {counts.frames} clouds, {counts.accepted} accepted, {counts.rejected} rejected, "
-               f"{counts.refused} refused; latency p50 {metrics['latency']['p50_ms']:.0f} ms")
+               f"{counts.refused} refused, {damage['skipped']} lost to bag damage; "
+               f"latency p50 {metrics['latency']['p50_ms']:.0f} ms")
     if "ate_m" in metrics:
         summary += f"; ATE RMSE {metrics['ate_m']['rmse']:.3f} m, RPE {metrics['rpe_translation_m']['rmse']:.3f} m"
+    if metrics["stopped"]:
+        summary += f"; stopped: {metrics['stopped']}"
     print(summary + f"; outputs in {options.out}")
-    return 0
+    return SIGNAL_EXIT_CODES[received[0]] if received else 0
 
 
 if __name__ == "__main__":

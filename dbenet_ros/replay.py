@@ -210,26 +210,26 @@ def replay(
                     counts.frames += 1
                     started = time.perf_counter()
                     refusal = cloud.error if isinstance(cloud, MalformedCloud) else None
-                    report = None
+                    scan_report = None
                     if refusal is None:
                         try:
-                            report = sequential.process(cloud.cloud.xyz, cloud.stamp_ns, cloud.frame_id, cloud.cloud.time)
+                            scan_report = sequential.process(cloud.cloud.xyz, cloud.stamp_ns, cloud.frame_id, cloud.cloud.time)
                         except InputError as err:
                             refusal = str(err)
-                    if report is not None and report.step.refused:  # a stamp that does not advance
-                        refusal = report.step.reason
+                    if scan_report is not None and scan_report.step.refused:  # a stamp that does not advance
+                        refusal = scan_report.step.reason
                     if refusal is not None:
                         counts.refused += 1
                         counts.refused_reasons.append(f"cloud {index}: {refusal}")
-                        report = report or sequential.refuse(refusal)
-                        writer.write(DIAGNOSTICS, sequential.diagnostics(report, cloud.stamp_ns), cloud.stamp_ns)
+                        scan_report = scan_report or sequential.refuse(refusal)
+                        writer.write(DIAGNOSTICS, sequential.diagnostics(scan_report, cloud.stamp_ns), cloud.stamp_ns)
                         continue
                     latencies.append(time.perf_counter() - started)
-                    step = report.step
+                    step = scan_report.step
                     counts.accepted += int(step.accepted and step.motion is not None)
                     counts.rejected += int(not (step.accepted or step.reinitialized))
                     counts.reinitialisations += int(step.reinitialized)
-                    messages = {**report.messages, DIAGNOSTICS: sequential.diagnostics(report, cloud.stamp_ns)}
+                    messages = {**scan_report.messages, DIAGNOSTICS: sequential.diagnostics(scan_report, cloud.stamp_ns)}
                     for name, msg in messages.items():
                         writer.write(name if name.startswith("/") else f"/{name}", msg, cloud.stamp_ns)
                     if step.accepted or step.reinitialized:

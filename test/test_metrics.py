@@ -144,9 +144,11 @@ def test_umeyama_recovers_rigid_and_similarity_alignment():
     points = np.random.default_rng(1).normal(size=(50, 3))
     transform = make_transform(rotation_z(35.0), [1.0, -2.0, 0.5])
     alignment, scale = umeyama_alignment(points, transform_points(points, transform))
-    np.testing.assert_allclose(alignment, transform, atol=1e-10) and scale == 1.0
+    np.testing.assert_allclose(alignment, transform, atol=1e-10)
+    assert scale == 1.0
     alignment, scale = umeyama_alignment(points, 2.5 * transform_points(points, transform), with_scale=True)
     assert scale == pytest.approx(2.5)
+    np.testing.assert_allclose(alignment, make_transform(rotation_z(35.0), [2.5, -5.0, 1.25]), atol=1e-10)
 
 
 def _trajectory(steps: int, step: np.ndarray) -> np.ndarray:

@@ -1,13 +1,15 @@
 """Point-cloud and transform files: read ``.ply .pcd .npy .bin`` clouds, write ``.ply``, read 4x4 matrices.
 
 All clouds are returned as ``float32`` arrays of shape ``[N, 3]`` in metres, in the frame the file
-stores them in. Nothing is dropped silently: non-finite points are returned as they are (the
-registration rejects them with a clear message), and a file that cannot be read raises
+stores them in. Nothing is dropped or invented silently: non-finite points are returned as they are
+(the registration rejects them with a clear message); a file that cannot be read, or holds fewer
+points than its header says (a PLY / PCD cut short: Open3D would pad it with zeros), raises
 :class:`PointCloudIOError` naming the file and the problem.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,11 @@ from dbenet_core.errors import InputError
 from dbenet_core.geometry import nearest_rotation
 
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".bin")
+HEADER_LIMIT = 65536  # bytes searched for the end of a PLY / PCD header
+PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
+             "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
+             "double": "f8", "float64": "f8"}
+PLY_ENDIAN = {"binary_little_endian": "<", "binary_big_endian": ">"}
 ROTATION_TOLERANCE = 1e-2
 
 
@@ -30,16 +37,16 @@ def read_points(path: str | Path) -> np.ndarray:
     ``C >= 3`` (the first three columns are x, y, z); ``.bin`` is a KITTI velodyne scan
     (float32 x, y, z, reflectance).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise PointCloudIOError(f"{path}: no such file")
+    path = _existing_file(path)
     suffix = path.suffix.lower()
     if suffix == ".npy":
         return _xyz_columns(_load_npy(path), path)
     if suffix == ".bin":
         return _read_kitti_bin(path)
-    if suffix in (".ply", ".pcd"):
-        return _read_open3d(path)
+    if suffix == ".ply":
+        return _read_ply(path)
+    if suffix == ".pcd":
+        return _read_open3d(path, _pcd_points(path))
     raise PointCloudIOError(f"{path}: unsupported point-cloud type {suffix!r}; expected one of {POINT_CLOUD_SUFFIXES}")
 
 
@@ -52,9 +59,30 @@ def write_points(path: str | Path, points: np.ndarray) -> Path:
         raise PointCloudIOError(f"{path}: can only write .ply files")
     xyz = _xyz_columns(np.asarray(points), path)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise PointCloudIOError(f"{path}: cannot create its folder ({error.strerror or error})") from None
     if not o3d.io.write_point_cloud(str(path), cloud, write_ascii=False):
         raise PointCloudIOError(f"{path}: Open3D could not write the file")
+    return path
+
+
+def check_output_ply(path: str | Path) -> Path:
+    """Check, before any work, that ``path`` can be written by :func:`write_points`: a ``.ply`` name,
+    not a folder, under a folder that exists (or can be created) and is writable."""
+    path = Path(path)
+    if path.suffix.lower() != ".ply":
+        raise PointCloudIOError(f"{path}: can only write .ply files")
+    if path.is_dir():
+        raise PointCloudIOError(f"{path}: is a directory, not a file to write")
+    ancestor = path.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise PointCloudIOError(f"{path}: cannot be written, {ancestor} is a file, not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise PointCloudIOError(f"{path}: cannot be written, {ancestor} is not writable")
     return path
 
 
@@ -64,9 +92,7 @@ def read_transform(path: str | Path) -> np.ndarray:
     the nearest rotation (files such as the 3DMatch demo's ``gt.npy`` are orthonormal only to about
     1e-4, which alone reads as a 0.6 degree rotation error). A rotation block farther than
     ``ROTATION_TOLERANCE`` from orthonormal, or a reflection, raises :class:`PointCloudIOError`."""
-    path = Path(path)
-    if not path.is_file():
-        raise PointCloudIOError(f"{path}: no such file")
+    path = _existing_file(path)
     if path.suffix.lower() == ".npy":
         values = _load_npy(path)
     else:
@@ -93,6 +119,15 @@ def read_transform(path: str | Path) -> np.ndarray:
     return matrix
 
 
+def _existing_file(path: str | Path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise PointCloudIOError(f"{path}: is a directory, not a file")
+    if not path.is_file():
+        raise PointCloudIOError(f"{path}: no such file")
+    return path
+
+
 def _load_npy(path: Path) -> np.ndarray:
     try:
         return np.load(path, allow_pickle=False)
@@ -115,11 +150,97 @@ def _read_kitti_bin(path: Path) -> np.ndarray:
     return _xyz_columns(np.fromfile(path, dtype=np.float32).reshape(-1, 4), path)
 
 
-def _read_open3d(path: Path) -> np.ndarray:
+def _read_open3d(path: Path, expected: int | None) -> np.ndarray:
+    """Points read by Open3D, refused unless they are the ``expected`` count of the file's header
+    (Open3D reports a failed or short read only on its log and pads with zeros)."""
     import open3d as o3d
 
     cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
     points = np.asarray(cloud.points)
     if len(points) == 0:
         raise PointCloudIOError(f"{path}: no points could be read (empty or malformed {path.suffix} file)")
+    if expected is not None and len(points) != expected:
+        raise PointCloudIOError(f"{path}: its header gives {expected} points, {len(points)} could be read")
     return points.astype(np.float32)
+
+
+def _header_lines(path: Path, end: bytes) -> tuple[list[str], int]:
+    """The text lines of a file's header up to the line starting with ``end`` and the header's size in bytes."""
+    with path.open("rb") as handle:
+        head = handle.read(HEADER_LIMIT)
+    lines, offset = [], 0
+    for raw in head.splitlines(keepends=True):
+        offset += len(raw)
+        line = raw.decode("ascii", errors="replace").strip()
+        lines.append(line)
+        if line.startswith(end.decode()):
+            return lines, offset
+    raise PointCloudIOError(f"{path}: no {end.decode()!r} line in the first {HEADER_LIMIT} bytes: not a valid header")
+
+
+def _read_ply(path: Path) -> np.ndarray:
+    """A PLY's vertices x, y, z, read here when the vertex element comes first with scalar properties
+    (every count checked against the header: a cut file, a short line or a word that is not a
+    number is refused; inf / nan are read as such); other layouts through Open3D with the count checked."""
+    lines, header_size = _header_lines(path, b"end_header")
+    if not lines or lines[0] != "ply":
+        raise PointCloudIOError(f"{path}: not a PLY file (no 'ply' first line)")
+    fmt = next((line.split()[1] for line in lines if line.startswith("format ")), "")
+    elements = [line.split() for line in lines if line.startswith("element ")]
+    properties = []
+    for line in lines[next((i for i, l in enumerate(lines) if l.startswith("element vertex")), len(lines)) + 1:]:
+        if not line.startswith("property "):
+            break
+        properties.append(line.split()[1:])
+    if not elements or elements[0][:2] != ["element", "vertex"] or len(elements[0]) != 3:
+        return _read_open3d(path, None)
+    count = int(elements[0][2])
+    names = [words[-1] for words in properties]
+    if any(words[0] == "list" or words[0] not in PLY_TYPES for words in properties) or not {"x", "y", "z"} <= set(names):
+        return _read_open3d(path, count)
+    columns = [names.index(axis) for axis in "xyz"]
+    if fmt == "ascii":
+        return _ascii_ply_points(path, header_size, count, len(names), columns)
+    if fmt not in PLY_ENDIAN:
+        raise PointCloudIOError(f"{path}: unknown PLY format {fmt!r}")
+    dtype = np.dtype([(name, PLY_ENDIAN[fmt] + PLY_TYPES[words[0]]) for name, words in zip(names, properties)])
+    available = path.stat().st_size - header_size
+    if available < count * dtype.itemsize:
+        raise PointCloudIOError(
+            f"{path}: cut short: its header gives {count} points ({count * dtype.itemsize} bytes), "
+            f"the file holds {available} bytes of them ({available // dtype.itemsize} whole points)")
+    vertices = np.fromfile(path, dtype=dtype, count=count, offset=header_size)
+    return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float32)
+
+
+def _ascii_ply_points(path: Path, header_size: int, count: int, width: int, columns: list[int]) -> np.ndarray:
+    with path.open("rb") as handle:
+        handle.seek(header_size)
+        rows = [line.split() for line in handle.read().decode("ascii", errors="replace").splitlines() if line.strip()]
+    if len(rows) < count:
+        raise PointCloudIOError(f"{path}: cut short: its header gives {count} points, the file holds {len(rows)} lines")
+    points = np.empty((count, 3), dtype=np.float64)
+    for index, row in enumerate(rows[:count]):
+        try:
+            if len(row) < width:
+                raise ValueError(f"{len(row)} values, {width} properties")
+            points[index] = [float(row[column]) for column in columns]
+        except ValueError as error:
+            raise PointCloudIOError(f"{path}: point {index} is not {width} numbers ({error})") from None
+    return points.astype(np.float32)
+
+
+def _pcd_points(path: Path) -> int | None:
+    """The point count of a PCD header, after checking that a binary PCD holds that many; None when unknown."""
+    lines, header_size = _header_lines(path, b"DATA")
+    fields = {line.split()[0]: line.split()[1:] for line in lines if line and not line.startswith("#")}
+    try:
+        count = int(fields["POINTS"][0])
+        stride = sum(int(size) * int(n) for size, n in zip(fields["SIZE"], fields.get("COUNT", ["1"] * len(fields["SIZE"]))))
+    except (KeyError, IndexError, ValueError):
+        return None
+    available = path.stat().st_size - header_size
+    if fields["DATA"][0] == "binary" and available < count * stride:
+        raise PointCloudIOError(f"{path}: cut short: its header gives {count} points ({count * stride} bytes), "
+                                f"the file holds {available} bytes of them")
+    return count

@@ -15,8 +15,10 @@ Topics (all stamps = sequence start time + times.txt, header stamp = bag time):
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +26,7 @@ from tqdm import tqdm
 
 from dbenet_core.datasets.kitti import KittiSequence
 from dbenet_core.errors import EXIT_BAD_INPUT, InputError, report_input_error
-from msg_tools.bags import STORAGE_PLUGINS, BagWriter
+from msg_tools.bags import STORAGE_PLUGINS, BagError, BagWriter
 from msg_tools.messages import NANOSECONDS_PER_SECOND
 from msg_tools.pointcloud2 import encode_pointcloud2
 from msg_tools.poses import odometry, pose_stamped, tf_message, transform_stamped
@@ -38,12 +40,39 @@ CAMERA_FRAME = "cam0"
 WORLD_FRAME = "world"
 
 
+@dataclass
+class Conversion:
+    """What a conversion wrote: scans written, and the indices of the 0-byte scans skipped."""
+
+    written: int
+    empty_skipped: list[int]
+
+
 def convert(
     sequence: KittiSequence, output_bag: Path | str, storage: str = "mcap", start_time_s: float = 0.0
-) -> int:
-    """Write ``sequence`` to a new bag at ``output_bag``; returns the number of scans written."""
+) -> Conversion:
+    """Write ``sequence`` to a new bag at ``output_bag``.
+
+    The bag is written under a temporary name beside it and renamed at the end, so an unreadable
+    scan (KittiError) or any failure leaves nothing at ``output_bag`` and no partial bag. A 0-byte
+    .bin (a scan the logger did not write) is skipped with its pose, with a warning, and counted."""
+    output_bag = Path(output_bag)
+    if output_bag.exists():
+        raise BagError(f"output bag already exists: {output_bag}")
+    partial = output_bag.with_name(f".{output_bag.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        conversion = _write(sequence, partial, storage, start_time_s)
+        partial.rename(output_bag)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    return conversion
+
+
+def _write(sequence: KittiSequence, output_bag: Path, storage: str, start_time_s: float) -> Conversion:
     stamps_ns = np.round((start_time_s + sequence.times) * NANOSECONDS_PER_SECOND).astype(np.int64)
     poses_velo = sequence.poses_velo
+    empty = []
     with BagWriter(output_bag, storage=storage) as bag:
         store = bag.typestore
         calibration = transform_stamped(
@@ -56,6 +85,11 @@ def convert(
         bag.write(TF_STATIC_TOPIC, tf_message([calibration], flavour=store), int(stamps_ns[0]))
         for index in tqdm(range(len(sequence)), desc="kitti2bag", unit="scan"):
             stamp_ns = int(stamps_ns[index])
+            if sequence.scan_paths[index].stat().st_size == 0:
+                print(f"kitti2bag: warning: {sequence.scan_paths[index]} is empty (0 bytes); scan {index} skipped",
+                      file=sys.stderr)
+                empty.append(index)
+                continue
             scan = sequence.scan(index)
             cloud = encode_pointcloud2(
                 scan[:, :3], stamp_ns=stamp_ns, frame_id=VELO_FRAME, extra_fields={"i": scan[:, 3]}, flavour=store
@@ -74,7 +108,7 @@ def convert(
                 flavour=store,
             )
             bag.write(ODOMETRY_TOPIC, ground_truth, stamp_ns)
-    return len(sequence)
+    return Conversion(len(sequence) - len(empty), empty)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -99,11 +133,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         sequence = KittiSequence.from_dir(args.sequence_dir, args.poses)
-        count = convert(sequence, args.output_bag, storage=args.storage, start_time_s=args.start_time)
+        conversion = convert(sequence, args.output_bag, storage=args.storage, start_time_s=args.start_time)
     except InputError as err:
         return report_input_error("kitti2bag", err)
     poses = "with" if sequence.poses_camera is not None else "without"
-    print(f"kitti2bag: wrote {count} scans {poses} ground-truth poses to {args.output_bag} ({args.storage})")
+    skipped = f", skipped {len(conversion.empty_skipped)} empty scans" if conversion.empty_skipped else ""
+    print(f"kitti2bag: wrote {conversion.written} scans {poses} ground-truth poses to {args.output_bag} "
+          f"({args.storage}){skipped}")
     return 0
 
 

@@ -31,6 +31,7 @@ LAZY_SUBCOMMANDS = {
     "adapt": ("dbenet_core.training.adapt", "fine-tune the descriptor on a robot's own unlabelled bag"),
 }
 EXIT_ACCEPTED = 0
+MAX_VOXELS_PER_AXIS = 2**20  # a finer grid than this is no registration setting, only a slow failure
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -176,16 +177,33 @@ def format_result(result: RegistrationResult) -> str:
 
 def _register(args: argparse.Namespace) -> int:
     from dbenet_core.geometry import transform_points
-    from dbenet_core.io import read_points, write_points
+    from dbenet_core.io import check_output_ply, read_points, write_points
     from dbenet_core.registration import register
 
     config = config_from_args(args)
+    out = None if args.out is None else check_output_ply(args.out)
     source, target = read_points(args.source), read_points(args.target)
+    for role, points in (("source", source), ("target", target)):
+        check_voxel_size(role, points, config.voxel.voxel_size)
     result = register(source, target, config)
-    if args.out:
-        write_points(args.out, transform_points(source, result.transformation))
-    print(json.dumps(result.to_dict()) if args.json else format_result(result))
+    print(json.dumps(result.to_dict()) if args.json else format_result(result), flush=True)
+    if out is not None:
+        write_points(out, transform_points(source, result.transformation))
     return EXIT_ACCEPTED if result.accepted else EXIT_REJECTED
+
+
+class ArgumentError(InputError):
+    """A command-line value that cannot work with the given clouds."""
+
+
+def check_voxel_size(role: str, points: np.ndarray, voxel_size: float) -> None:
+    """ArgumentError when ``voxel_size`` (metres) splits the cloud's extent into more than
+    :data:`MAX_VOXELS_PER_AXIS` voxels along an axis (Open3D's voxel grid itself fails at 2**31)."""
+    finite = points[np.isfinite(points).all(axis=1)]
+    extent = float(np.ptp(finite, axis=0).max()) if len(finite) else 0.0
+    if extent / voxel_size > MAX_VOXELS_PER_AXIS:
+        raise ArgumentError(f"--voxel {voxel_size:g} m is too small for the {role} cloud's extent of {extent:.3g} m "
+                            f"(more than {MAX_VOXELS_PER_AXIS} voxels along an axis)")
 
 
 def _print_report(report: BenchmarkReport, args: argparse.Namespace) -> int:

@@ -95,17 +95,20 @@ def test_unusable_input_exits_2_with_a_one_line_reason(tmp_path, capsys, good_cl
     assert main(["register", str(path), str(good_cloud), "--descriptor", "fpfh", "--voxel", "0.05"]) == 2
     error = capsys.readouterr().err
     assert message in error and error.count("\n") == 1
+    if name in ("missing.ply", "garbage.npy", "cloud.xyz"):
+        assert str(path) in error, "a file that cannot be read is named"
 
 
 def test_missing_network_checkpoint_exits_2(good_cloud, capsys):
     assert main(["register", str(good_cloud), str(good_cloud), "--descriptor", "dbenet", "--model", "/no/such/model.safetensors"]) == 2
     error = capsys.readouterr().err
-    assert ("/no/such/model.safetensors" in error or "unavailable" in error) and error.count("\n") == 1
+    assert "/no/such/model.safetensors" in error and error.count("\n") == 1
 
 
 def test_bad_option_exits_2(good_cloud, capsys):
     assert main(["register", str(good_cloud), str(good_cloud), "--voxel", "-1"]) == 2
-    assert "positive" in capsys.readouterr().err
+    error = capsys.readouterr().err
+    assert "positive" in error and "voxel" in error
 
 
 def test_unrelated_clouds_are_rejected_with_exit_1(tmp_path, capsys, good_cloud):

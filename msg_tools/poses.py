@@ -2,8 +2,9 @@
 
 ``T`` is a 4x4 homogeneous rigid transform in metres; a pose of ``child`` in ``frame_id`` is the
 transform T_frame_child that maps child-frame points into ``frame_id``. Quaternions are in ROS
-order (x, y, z, w), normalised, with w >= 0. Covariances are 6x6 over (x, y, z, rot_x, rot_y,
-rot_z), stored row-major in the 36-element message arrays.
+order (x, y, z, w), normalised, with w >= 0. Covariances are 6x6 over (x, y, z, roll, pitch, yaw):
+a small translation and small rotations about the header frame's x, y, z axes, applied on the left
+of the pose (docs/ROS.md, Frames); stored row-major in the 36-element message arrays.
 """
 
 from __future__ import annotations

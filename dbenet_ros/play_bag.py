@@ -35,7 +35,15 @@ from tqdm import tqdm
 
 from dbenet_core.errors import InputError, report_input_error
 from dbenet_ros.recorder import wait_until
-from msg_tools.bags import BagCloud, BagError, MalformedCloud, count_messages, iter_pointclouds, pointcloud_topics
+from msg_tools.bags import (
+    BagCloud,
+    BagError,
+    MalformedCloud,
+    ReadReport,
+    count_messages,
+    iter_pointclouds,
+    pointcloud_topics,
+)
 from msg_tools.messages import make_time, rclpy_message_class
 from msg_tools.pointcloud2 import POSITION_NAMES, encode_pointcloud2
 
@@ -108,16 +116,17 @@ def rclpy_cloud(cloud: BagCloud) -> Any:
     return encode_pointcloud2(cloud.cloud.xyz, stamp_ns=cloud.stamp_ns, frame_id=cloud.frame_id, extra_fields=extra)
 
 
-def bag_clouds(bag: Path, topics: Sequence[str]) -> Iterator[BagCloud | MalformedCloud]:
+def bag_clouds(bag: Path, topics: Sequence[str], report: ReadReport | None = None) -> Iterator[BagCloud | MalformedCloud]:
     """Clouds of ``topics`` merged in header-stamp order; a cloud that does not decode comes as a
-    :class:`MalformedCloud` so that playback can skip it and go on."""
-    streams = [iter_pointclouds(bag, topic, on_error="report") for topic in topics]
+    :class:`MalformedCloud` so that playback can skip it and go on; what a damaged bag lost goes to ``report``."""
+    streams = [iter_pointclouds(bag, topic, on_error="report", report=report) for topic in topics]
     return heapq.merge(*streams, key=lambda cloud: cloud.stamp_ns)
 
 
 def play(bag: Path | str, node: Node, options: PlayOptions) -> int:
     """Publish the bag's clouds on ``node`` paced by their header stamps / ``options.rate``; returns
-    the number of clouds published. A cloud that does not decode is skipped with a warning.
+    the number of clouds published. A cloud that does not decode is skipped with a warning; a damaged
+    bag is played as far as it can be read, and what was lost is logged as warnings at the end.
     Raises BagError for an unreadable bag or unknown topic."""
     bag = Path(bag)
     if not options.rate > 0:
@@ -138,7 +147,8 @@ def play(bag: Path | str, node: Node, options: PlayOptions) -> int:
     total = sum(count_messages(bag, topic) for topic in topics)
     published = 0
     first_stamp_ns = started = None
-    for cloud in tqdm(bag_clouds(bag, topics), total=total, desc="play_bag", unit="cloud"):
+    report = ReadReport()
+    for cloud in tqdm(bag_clouds(bag, topics, report), total=total, desc="play_bag", unit="cloud"):
         if isinstance(cloud, MalformedCloud):
             node.get_logger().warning(f"skipping malformed cloud {cloud.index} on {cloud.topic}: {cloud.error}")
             continue
@@ -155,6 +165,8 @@ def play(bag: Path | str, node: Node, options: PlayOptions) -> int:
             node.get_logger().warning(f"no message on {options.paced_by} for cloud {published} within "
                                       f"{options.pace_timeout_s} s; going on")
             pacer.count = published
+    for note in report.notes:
+        node.get_logger().warning(f"damaged bag: {note}")
     time.sleep(options.linger_s)
     return published
 

@@ -91,6 +91,24 @@ def test_a_malformed_cloud_is_skipped_and_playback_goes_on(tmp_path: Path, conte
     assert received == [stamps[0], stamps[2], stamps[3]]
 
 
+def test_a_bag_cut_short_is_played_up_to_the_cut(tmp_path: Path, context) -> None:
+    """A recorder that crashed: the mcap file ends in the 4th of 5 clouds (no summary, no footer)."""
+    bag = tmp_path / "bag"
+    stamps = write_drive_bag(bag, num_scans=5)
+    (mcap,) = bag.glob("*.mcap")
+    os.truncate(mcap, int(mcap.stat().st_size * 0.7))
+    recorder_node = rclpy.create_node("dbenet_play_cut_probe", context=context)
+    player = rclpy.create_node("dbenet_play_cut", context=context)
+    recorder = TopicRecorder(recorder_node, {"/points": "sensor_msgs/msg/PointCloud2"})
+    with BackgroundSpinner([recorder_node], context=context):
+        assert play(bag, player, PlayOptions(rate=10.0, wait_for_subscribers_s=10.0)) == 3
+        assert wait_until(lambda: len(recorder.messages("/points")) == 3, 10.0)
+    received = [stamp_ns_of(c.header) for c in recorder.messages("/points")]
+    player.destroy_node()
+    recorder_node.destroy_node()
+    assert received == stamps[:3]
+
+
 def test_parse_remaps_rejects_malformed_entries(capsys) -> None:
     assert parse_remaps(["/a:=/b", "c:=d"]) == {"/a": "/b", "c": "d"}
     with pytest.raises(InputError, match="TOPIC:=NEW_TOPIC"):

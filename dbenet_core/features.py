@@ -1,8 +1,9 @@
 """Descriptor registry: ``dbenet`` (the network) and ``fpfh`` (Open3D FPFH), behind one interface.
 
-A descriptor maps ``[N, 3]`` points (metres, the cloud's own frame) and a
-:class:`~dbenet_core.config.RegistrationConfig` to ``(keypoints [M, 3] float32, descriptors [M, D]
-float32)``, one descriptor per keypoint, keypoints in the same frame as the input points.
+A descriptor maps ``[N, 3]`` points (metres), a :class:`~dbenet_core.config.RegistrationConfig`
+and the sensor's position in the points' frame (``viewpoint``, where normals face) to
+``(keypoints [M, 3] float32, descriptors [M, D] float32)``, one descriptor per keypoint, keypoints
+in the same frame as the input points.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from dbenet_core.config import RegistrationConfig
 from dbenet_core.errors import InputError
 from dbenet_core.geometry import estimate_normals, voxel_downsample
 
-Descriptor = Callable[[np.ndarray, RegistrationConfig], tuple[np.ndarray, np.ndarray]]
+Descriptor = Callable[[np.ndarray, RegistrationConfig, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 DESCRIPTORS: dict[str, Descriptor] = {}
 
@@ -35,26 +36,28 @@ def register_descriptor(name: str) -> Callable[[Descriptor], Descriptor]:
     return add
 
 
-def describe(points: np.ndarray, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Keypoints and descriptors of ``points`` with the descriptor named by ``config.descriptor.name``."""
+def describe(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints and descriptors of ``points`` with the descriptor named by ``config.descriptor.name``;
+    ``viewpoint`` is the sensor's position in the points' frame (default: its origin)."""
     name = config.descriptor.name
     try:
         descriptor = DESCRIPTORS[name]
     except KeyError:
         raise DescriptorError(f"unknown descriptor {name!r}; expected one of {sorted(DESCRIPTORS)}") from None
-    keypoints, descriptors = descriptor(points, config)
+    keypoints, descriptors = descriptor(points, config, np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64))
     return np.ascontiguousarray(keypoints, dtype=np.float32), np.ascontiguousarray(descriptors, dtype=np.float32)
 
 
 @register_descriptor("fpfh")
-def fpfh_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """33-d FPFH on the voxel-downsampled cloud; normal / feature radii are the config factors x voxel (m)."""
+def fpfh_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """33-d FPFH on the voxel-downsampled cloud, normals facing ``viewpoint``; normal / feature radii
+    are the config factors x voxel (m)."""
     import open3d as o3d
 
     voxel = config.voxel_size
     options = config.descriptor
     cloud = voxel_downsample(points, voxel)
-    estimate_normals(cloud, options.fpfh_normal_radius_factor * voxel, options.fpfh_max_nn_normal)
+    estimate_normals(cloud, options.fpfh_normal_radius_factor * voxel, options.fpfh_max_nn_normal, viewpoint)
     search = o3d.geometry.KDTreeSearchParamHybrid(
         radius=options.fpfh_feature_radius_factor * voxel, max_nn=options.fpfh_max_nn_feature
     )
@@ -63,8 +66,9 @@ def fpfh_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.nd
 
 
 @register_descriptor("dbenet")
-def dbenet_features(points: np.ndarray, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """32-d DBENet descriptors, one per voxel, from the model named (or checkpoint path) in the config."""
+def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """32-d DBENet descriptors, one per voxel, from the model named (or checkpoint path) in the config
+    (the network uses no normals: ``viewpoint`` is not needed)."""
     try:
         from dbenet_core.model.inference import extract_features
     except ImportError as error:

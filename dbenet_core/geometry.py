@@ -132,10 +132,11 @@ def voxel_downsample(points: np.ndarray, voxel_size: float):
     return to_open3d(points).voxel_down_sample(voxel_size)
 
 
-def estimate_normals(cloud, radius: float, max_nn: int) -> None:
+def estimate_normals(cloud, radius: float, max_nn: int, viewpoint: np.ndarray | None = None) -> None:
     """Estimate unit normals of an Open3D cloud in place (hybrid radius / k search, radius in metres),
-    oriented towards the frame origin (the sensor / camera of a scan or fragment)."""
+    oriented towards ``viewpoint`` (metres, the cloud's frame; default its origin: the sensor /
+    camera of a scan or fragment)."""
     import open3d as o3d
 
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    cloud.orient_normals_towards_camera_location(np.zeros(3))
+    cloud.orient_normals_towards_camera_location(np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64))

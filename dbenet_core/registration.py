@@ -35,7 +35,7 @@ from dbenet_core.estimation import (
     root_mean_square,
 )
 from dbenet_core.features import describe
-from dbenet_core.geometry import crop_range, random_sample_indices
+from dbenet_core.geometry import adjoint, crop_range, make_transform, random_sample_indices
 from dbenet_core.matching import correspondences
 from dbenet_core.ransac import ransac
 
@@ -46,7 +46,7 @@ class RegistrationError(InputError):
 
 @dataclass
 class Features:
-    """Keypoints ``[M, 3]`` float32 (metres, the cloud's own frame), descriptors ``[M, D]`` float32,
+    """Keypoints ``[M, 3]`` float64 (metres, the cloud's own frame), descriptors ``[M, D]`` float32,
     and the seconds each preprocessing / descriptor stage took."""
 
     keypoints: np.ndarray
@@ -107,7 +107,7 @@ class RegistrationResult:
 
 
 def validate_points(points: np.ndarray, role: str = "cloud") -> np.ndarray:
-    """``points`` as a float32 ``[N, 3]`` array; raises :class:`RegistrationError` naming ``role``
+    """``points`` as a float64 ``[N, 3]`` array; raises :class:`RegistrationError` naming ``role``
     when it is not ``N x 3`` (or more columns), is empty, or holds NaN / infinite coordinates."""
     array = np.asarray(points)
     if array.ndim != 2 or array.shape[1] < 3 or not np.issubdtype(array.dtype, np.number):
@@ -117,7 +117,18 @@ def validate_points(points: np.ndarray, role: str = "cloud") -> np.ndarray:
     finite = np.isfinite(array[:, :3]).all(axis=1)
     if not finite.all():
         raise RegistrationError(f"{role}: {int((~finite).sum())} of {len(array)} points have NaN or infinite coordinates")
-    return np.ascontiguousarray(array[:, :3], dtype=np.float32)
+    return np.ascontiguousarray(array[:, :3], dtype=np.float64)
+
+
+def centre_of(points: np.ndarray) -> np.ndarray:
+    """The mean of ``[N, 3]`` points, float64 metres. float32 holds 7 significant digits, so a
+    cloud at map or UTM coordinates (1e5-1e6 m) is centred on it before any float32 stage; the
+    pipeline then sees the same centred points wherever the cloud lies in its frame."""
+    return np.asarray(points, dtype=np.float64).mean(axis=0)
+
+
+def _translation(offset: np.ndarray) -> np.ndarray:
+    return make_transform(np.eye(3), offset)
 
 
 def compute_features(points: np.ndarray, config: RegistrationConfig, role: str = "cloud") -> Features:
@@ -133,7 +144,9 @@ def compute_features(points: np.ndarray, config: RegistrationConfig, role: str =
     if len(kept) == 0:
         raise RegistrationError(f"{role}: no points within range [{voxel.min_range}, {voxel.max_range}] m of the sensor")
     preprocessed = time.perf_counter()
-    keypoints, descriptors = describe(kept, config)
+    origin = centre_of(kept)
+    local_keypoints, descriptors = describe((kept - origin).astype(np.float32), config, viewpoint=-origin)
+    keypoints = local_keypoints.astype(np.float64) + origin
     if len(keypoints) < config.ransac.ransac_n:
         raise RegistrationError(
             f"{role}: only {len(keypoints)} keypoints after {config.voxel_size} m voxelisation; "
@@ -167,15 +180,22 @@ def register_features(
     """Estimate ``T_target_source`` from the :class:`Features` of two clouds (e.g. a scan described
     once and reused): match, RANSAC, optional ICP refinement, gates. ``prior`` (4x4
     ``T_target_source``) is an extra ICP initial guess and the reference of the jump gates
-    (identity when None). A failed estimate returns ``accepted=False`` with ``reason``."""
+    (identity when None). A failed estimate returns ``accepted=False`` with ``reason``.
+
+    The estimation runs on the keypoints of each cloud centred on its :func:`centre_of` (in
+    float64), so clouds far from their frame's origin keep their precision; the offsets go back
+    into the transform and the covariance."""
     started = time.perf_counter()
     timings: dict[str, float] = {}
     source_keypoints, target_keypoints = source_features.keypoints, target_features.keypoints
+    source_origin, target_origin = centre_of(source_keypoints), centre_of(target_keypoints)
+    source_local = np.asarray(source_keypoints, dtype=np.float64) - source_origin
+    target_local = np.asarray(target_keypoints, dtype=np.float64) - target_origin
 
     stage = time.perf_counter()
     source_indices, target_indices = correspondences(source_features.descriptors, target_features.descriptors, config.match)
     pairs = np.stack([source_indices, target_indices], axis=1).astype(np.int64).reshape(-1, 2)
-    source_matched, target_matched = source_keypoints[pairs[:, 0]], target_keypoints[pairs[:, 1]]
+    source_matched, target_matched = source_local[pairs[:, 0]], target_local[pairs[:, 1]]
     timings["matching"] = time.perf_counter() - stage
 
     fallback = np.eye(4) if prior is None else np.asarray(prior, dtype=np.float64)
@@ -196,17 +216,21 @@ def register_features(
 
     stage = time.perf_counter()
     if config.refine.method == "point_to_plane":
-        guesses = [estimate.transformation] + ([fallback] if prior is not None else [])
-        refined = refine_point_to_plane(source_keypoints, target_keypoints, guesses, config)
-        transformation, fitness, rmse = refined.transformation, refined.fitness, refined.inlier_rmse
-        mask = inlier_mask(source_matched, target_matched, transformation, config.ransac_distance)
+        prior_local = _translation(-target_origin) @ fallback @ _translation(source_origin)
+        guesses = [estimate.transformation] + ([prior_local] if prior is not None else [])
+        refined = refine_point_to_plane(source_local, target_local, guesses, config)
+        local, fitness, rmse = refined.transformation, refined.fitness, refined.inlier_rmse
+        mask = inlier_mask(source_matched, target_matched, local, config.ransac_distance)
         information, constraining = refined.information, int(refined.fitness * len(source_keypoints))
         sigma = rmse
     else:
-        transformation, mask = estimate.transformation, estimate.inlier_mask
-        fitness, rmse = evaluate(source_keypoints, target_keypoints, transformation, config.ransac_distance)
+        local, mask = estimate.transformation, estimate.inlier_mask
+        fitness, rmse = evaluate(source_local, target_local, local, config.ransac_distance)
         information, constraining = point_to_point_information(target_matched[mask]), int(mask.sum())
-        sigma = root_mean_square(residuals(source_matched[mask], target_matched[mask], transformation))
+        sigma = root_mean_square(residuals(source_matched[mask], target_matched[mask], local))
+    transformation = _translation(target_origin) @ local @ _translation(-source_origin)
+    shift = adjoint(_translation(target_origin))  # a motion about the centred target frame -> about its origin
+    covariance = shift @ covariance_from_information(information, sigma, constraining) @ shift.T
     timings["refine"] = time.perf_counter() - stage
 
     num_inliers = int(mask.sum())
@@ -223,7 +247,7 @@ def register_features(
         target_keypoints=target_keypoints,
         correspondences=pairs,
         inlier_mask=mask,
-        covariance=covariance_from_information(information, sigma, constraining),
+        covariance=covariance,
         timings=timings,
         ransac_iterations=estimate.iterations,
         ransac_converged=estimate.converged,

@@ -423,6 +423,26 @@ def test_gate_rejection_is_reported_with_reason(terrain_features):
     assert register_features(source_features, target_features, config).accepted, "no prior: no jump gates"
 
 
+def test_a_pair_a_million_metres_from_the_origin_registers_as_near_it(terrain_pair):
+    """Map or UTM coordinates: both clouds moved 1e6 m give the same transform (seen from the
+    moved frame) as the pair near the origin, where float32 points would be 6 cm apart. (FPFH
+    normals face the frame's origin, now far away, so the matches differ; the estimate does not.)"""
+    config = fpfh_config(refine=RefineConfig(method="point_to_plane"))
+    offset = np.array([1.0e6, -1.0e6, 2.5e5])
+    shift = make_transform(np.eye(3), offset)
+    near = register(*terrain_pair, config)
+    far = register(*(points.astype(np.float64) + offset for points in terrain_pair), config)
+    assert near.accepted and far.accepted
+    rotation_error, translation_error = transform_errors(invert_transform(shift) @ far.transformation @ shift, near.transformation)
+    assert rotation_error < 1e-4 and translation_error < 1e-5
+    assert transform_errors(invert_transform(shift) @ far.transformation @ shift, KNOWN_MOTION)[0] < 0.5
+    np.testing.assert_allclose(far.source_keypoints - offset, near.source_keypoints, atol=1e-6)
+    assert far.fitness == pytest.approx(near.fitness, abs=1e-3) and far.inlier_rmse == pytest.approx(near.inlier_rmse, rel=1e-3)
+    np.testing.assert_allclose(far.covariance[3:, 3:], near.covariance[3:, 3:], rtol=1e-4)
+    assert np.all(np.diag(far.covariance)[:3] > np.diag(near.covariance)[:3]), \
+        "a rotation about the far origin moves the points: the translation variance grows"
+
+
 @pytest.mark.parametrize(
     "points, message",
     [

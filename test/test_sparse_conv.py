@@ -19,7 +19,10 @@ from dbenet_core.sparse import (
 from dbenet_core.sparse import conv as conv_module
 from dbenet_core.sparse import kernel_map as kernel_map_module
 
-DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+# The CUDA parity cases: the sparse convolution on CUDA against the dense reference computed on the CPU.
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device here: the CUDA sparse convolution is checked against the "
+    "CPU dense reference where torch.cuda.is_available()"))]
 GRID = 8  # dense reference grid edge, in cells of the input tensor stride
 BATCH = 2
 TOLERANCE = {"rtol": 1e-4, "atol": 1e-5}
@@ -67,16 +70,17 @@ def gemm_path(request, monkeypatch):
 
 
 def assert_matches_dense(sparse_out, dense_fn, x_feats, conv, out_spacing):
-    """Forward values at the output sites and gradients of feats and weight equal the dense reference."""
-    probe = torch.randn_like(sparse_out.feats)
-    (sparse_out.feats * probe).sum().backward()
-    feats_ref = x_feats.detach().clone().requires_grad_(True)
-    weight_ref = conv.weight.detach().clone().requires_grad_(True)
-    dense_out = gather_dense(dense_fn(feats_ref, weight_ref), sparse_out.coords, out_spacing)
+    """Forward values at the output sites and gradients of feats and weight (on any device) equal
+    the dense reference, which ``dense_fn`` computes on the CPU."""
+    probe = torch.randn(sparse_out.feats.shape)
+    (sparse_out.feats * probe.to(sparse_out.feats.device)).sum().backward()
+    feats_ref = x_feats.detach().cpu().clone().requires_grad_(True)
+    weight_ref = conv.weight.detach().cpu().clone().requires_grad_(True)
+    dense_out = gather_dense(dense_fn(feats_ref, weight_ref), sparse_out.coords.cpu(), out_spacing)
     (dense_out * probe).sum().backward()
-    torch.testing.assert_close(sparse_out.feats.detach(), dense_out.detach(), **TOLERANCE)
-    torch.testing.assert_close(x_feats.grad, feats_ref.grad, **TOLERANCE)
-    torch.testing.assert_close(conv.weight.grad, weight_ref.grad, **TOLERANCE)
+    torch.testing.assert_close(sparse_out.feats.detach().cpu(), dense_out.detach(), **TOLERANCE)
+    torch.testing.assert_close(x_feats.grad.cpu(), feats_ref.grad, **TOLERANCE)
+    torch.testing.assert_close(conv.weight.grad.cpu(), weight_ref.grad, **TOLERANCE)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -98,7 +102,7 @@ def test_convolution_matches_dense_conv3d(device, kernel_size, stride, tensor_st
     padding = (kernel_size - 1) // 2 if kernel_size % 2 else 0
 
     def dense(f, w):
-        grid = scatter_dense(coords, f, tensor_stride, GRID)
+        grid = scatter_dense(coords.cpu(), f, tensor_stride, GRID)
         return F.conv3d(grid, dense_weight(w, kernel_size), stride=stride, padding=padding)
 
     assert_matches_dense(out, dense, feats, conv, tensor_stride * stride)
@@ -124,7 +128,7 @@ def test_transposed_convolution_matches_dense_conv_transpose3d(device, kernel_si
     padding = (kernel_size - 1) // 2
 
     def dense(f, w):
-        grid = scatter_dense(coarse, f, coarse_stride, GRID // stride)
+        grid = scatter_dense(coarse.cpu(), f, coarse_stride, GRID // stride)
         weight = dense_weight(w, kernel_size).transpose(0, 1)
         return F.conv_transpose3d(grid, weight, stride=stride, padding=padding, output_padding=stride - 1)
 

@@ -1,7 +1,8 @@
 """``replay``: run the node's odometry offline over a bag, without DDS, and write every output to a folder.
 
-    replay BAG --out DIR [--topic T] [--params-file YAML] [--preset P] [--model M] [--descriptor D]
-           [-p NAME:=VALUE ...] [--gt POSES [--calib CALIB]] [--start I] [--end I] [--every K]
+    replay BAG --out DIR [--overwrite] [--topic T] [--params-file YAML] [--preset P] [--model M]
+           [--descriptor D] [-p NAME:=VALUE ...] [--gt POSES [--calib CALIB]]
+           [--gt-topic TOPIC | --gt-frame FRAME] [--start I] [--end I] [--every K]
 
 Registration settings are the node's parameters (docs/ROS.md): from ``--params-file`` (the node's
 YAML), then ``--preset`` / ``--model`` / ``--descriptor``, then ``-p NAME:=VALUE`` (as ``ros2 run ... -p``).
@@ -14,11 +15,15 @@ into DIR:
 - ``bag/``: rosbag2 (mcap) with /odometry, /pose, /correspondences, /diagnostics, /tf;
 - ``trajectory_tum.txt`` and ``trajectory_kitti.txt`` (T_odom_sensor of every published odometry);
 - ``trajectory.png`` (x-y path, with ground truth when known);
-- ``metrics.json``: frame counts, per-frame latency p50 / p95 / max, and with ground truth ATE / RPE.
+- ``metrics.json``: frame counts, per-frame latency p50 / p95 / max, what a damaged bag lost
+  (``bag_damage``), why the run stopped early (``stopped``), and with ground truth ATE / RPE.
 
-Ground truth comes from ``--gt`` (a KITTI poses file, one pose per cloud of the topic in bag order,
-camera-0 poses converted with ``--calib``'s Tr when given) or else from a PoseStamped topic of the
-bag (``--gt-topic``, default /kitti/ground_truth/pose as kitti2bag writes it), matched by stamp.
+``--out`` and the ground truth are checked before any work. Ground truth comes from ``--gt`` (a
+KITTI poses file, one pose per cloud of the topic in bag order, camera-0 poses converted with
+``--calib``'s Tr when given) or else from the bag (:mod:`dbenet_ros.ground_truth`: a pose or
+odometry topic, ``--gt-topic``, default /kitti/ground_truth/pose as kitti2bag writes it, or a
+``/tf`` child frame, ``--gt-frame``), matched by stamp. The outputs for the clouds processed are
+written however the run ends (SIGINT / SIGTERM, a bag unreadable further, a bug).
 """
 
 from __future__ import annotations

@@ -11,13 +11,20 @@ dbenet_register:
     # One torch thread: robust when other processes share the cores (on 2 cores, 2 threads were
     # 2.7x slower than 1 with one core busy, 1.6x faster when idle; docs/benchmarks/threads.md).
     threads: 1
-    # Jump gates for a vehicle scanned at 10 Hz: the deviation from the constant-velocity prior.
+    # Jump gates for a vehicle scanned at 10 Hz: the deviation from the constant-velocity prior
+    # (sequential mode only: a pair in pair mode has no prior, so they do not apply there).
     max_translation: 5.0
     max_rotation_deg: 20.0
     max_consecutive_rejections: 5
+    tracking: hybrid
     max_input_points: 1000000
     odom_frame: odom
+    # REP 105: odometry of base_frame; empty: the clouds' frame (the sensor is the base). With a
+    # base frame, base_to_sensor is the sensor's pose in it: x y z (m) roll pitch yaw (rad), e.g.
+    # base_frame: base_link
+    # base_to_sensor: [0.0, 0.0, 1.73, 0.0, 0.0, 0.0]
     base_frame: ""
+    base_to_sensor: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     publish_tf: true
     publish_markers: true
     publish_aligned: false

@@ -4,6 +4,21 @@
 ``{topic: message}`` (topics relative to the node's namespace except /diagnostics and /tf) in the
 requested flavour, and keeps the odometry state the messages need: the accumulated pose
 covariance and the previous stamp (for the twist). Every stamp is an input header stamp (ns).
+
+Frames (REP 105). The clouds' frame_id is the sensor frame ``s``; :class:`dbenet_core.odometry.Odometry`
+estimates the sensor's motion, ``step.pose`` = T_s0_sk (scan k's sensor pose in the first scan's).
+``base_frame`` ``b`` carries the sensor at the fixed extrinsic T_b_s (``base_to_sensor``), and
+``odom_frame`` is the base's pose at the first scan, so the odometry published is
+
+    T_odom_base_k = T_b_s @ T_s0_sk @ inv(T_b_s)
+
+(the base's relative motion T_bj_bk is T_b_s @ T_sj_sk @ inv(T_b_s) likewise). With the default
+identity extrinsic and an empty ``base_frame`` the base is the sensor.
+
+Covariances, everywhere in this package: 6x6 over (x, y, z, roll, pitch, yaw), i.e. a small
+translation and a small rotation about the x, y, z axes of the message's header frame, applied on
+the left of the estimate (T = Exp(d) @ T_estimate); m^2 and rad^2. A covariance moves to another
+frame with the adjoint (:func:`dbenet_core.geometry.adjoint`).
 """
 
 from __future__ import annotations
@@ -14,7 +29,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.geometry import invert_transform, skew, transform_points
+from dbenet_core.geometry import adjoint, invert_transform, transform_from_xyz_rpy, transform_points
 from dbenet_core.odometry import OdometryStep
 from dbenet_core.registration import RegistrationResult
 from msg_tools.diagnostics import diagnostic_array
@@ -31,28 +46,37 @@ ORIGIN_VARIANCE = 1e-9
 
 @dataclass(frozen=True)
 class OutputOptions:
-    """Frames and optional outputs: ``base_frame`` empty means the input cloud's frame."""
+    """Frames and optional outputs. ``base_frame`` empty means the input cloud's frame (the sensor
+    is the base); ``base_to_sensor`` is the sensor's pose in ``base_frame`` as (x, y, z, roll,
+    pitch, yaw), metres and radians (:func:`~dbenet_core.geometry.transform_from_xyz_rpy`)."""
 
     odom_frame: str = "odom"
     base_frame: str = ""
+    base_to_sensor: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     markers: bool = True
     aligned: bool = False
     tf: bool = True
     max_markers: int = 500
 
+    @property
+    def T_base_sensor(self) -> np.ndarray:
+        """4x4 extrinsic T_b_s: maps sensor-frame points into ``base_frame``."""
+        return transform_from_xyz_rpy(self.base_to_sensor)
+
 
 def compose_pose_covariance(pose_covariance: np.ndarray, T_odom_target: np.ndarray, relative_covariance: np.ndarray) -> np.ndarray:
-    """Covariance (x, y, z, roll, pitch, yaw; odom frame) of ``T_odom_target @ T_target_source``.
+    """Covariance (odom frame) of ``T_odom_target @ T_target_source``.
 
     ``relative_covariance`` is the registration's covariance in the target frame; it is moved into
     the odom frame with the adjoint of ``T_odom_target`` and added (independent increments).
     """
-    rotation, translation = T_odom_target[:3, :3], T_odom_target[:3, 3]
-    adjoint = np.zeros((6, 6))
-    adjoint[:3, :3] = rotation
-    adjoint[:3, 3:] = skew(translation) @ rotation
-    adjoint[3:, 3:] = rotation
-    return pose_covariance + adjoint @ relative_covariance @ adjoint.T
+    return pose_covariance + change_frame(relative_covariance, T_odom_target)
+
+
+def change_frame(covariance: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
+    """A covariance of a pose perturbed in frame ``b`` expressed in frame ``a``: ``Ad C Ad^T``."""
+    moved = adjoint(T_a_b)
+    return moved @ covariance @ moved.T
 
 
 def twist_of(T_previous_current: np.ndarray, covariance: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -70,14 +94,17 @@ def twist_of(T_previous_current: np.ndarray, covariance: np.ndarray, dt_s: float
 
 def step_status(step: OdometryStep, max_consecutive_rejections: int) -> tuple[str, str]:
     """Diagnostic level ("OK" / "WARN" / "ERROR") and message of an odometry step."""
-    if step.result is None:
-        return ("WARN", "re-initialised from this scan") if step.reinitialized else ("OK", "first scan")
+    if step.refused:
+        return "WARN", f"refused ({step.reason})"
+    if step.reinitialized:
+        return "WARN", "re-initialised from this scan"
     if step.accepted:
-        return "OK", "accepted"
+        text = "first scan" if step.motion is None else f"accepted ({step.estimator})"
+        return ("WARN", "; ".join([text, *step.warnings])) if step.warnings else ("OK", text)
     if step.consecutive_rejections >= max_consecutive_rejections:
-        return "ERROR", (f"rejected ({step.result.reason}); {step.consecutive_rejections} in a row, "
+        return "ERROR", (f"rejected ({step.reason}); {step.consecutive_rejections} in a row, "
                          "re-initialising from the next scan")
-    return "WARN", f"rejected ({step.result.reason})"
+    return "WARN", f"rejected ({step.reason})"
 
 
 def result_values(result: RegistrationResult) -> dict[str, object]:
@@ -108,7 +135,8 @@ class OutputBuilder:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the odometry state (covariance back to the origin's, no previous stamp)."""
+        """Forget the odometry state (the sensor pose's covariance, in the first scan's sensor
+        frame, back to the origin's; no previous stamp)."""
         self.pose_covariance = ORIGIN_VARIANCE * np.eye(6)
         self._previous_stamp_ns: int | None = None
 
@@ -119,9 +147,15 @@ class OutputBuilder:
         are points in the target cloud's frame, so they carry the target stamp: a TF consumer (RViz
         with fixed frame odom) then places them where the target scan was, also when both clouds
         share one sensor frame_id, as consecutive scans do."""
-        T, options, flavour = result.transformation, self.options, self.flavour
         messages = {POSE: pose_with_covariance_stamped(
-            T, result.covariance, stamp_ns=stamp_ns, frame_id=target_frame, flavour=flavour)}
+            result.transformation, result.covariance, stamp_ns=stamp_ns, frame_id=target_frame, flavour=self.flavour)}
+        return {**messages, **self._clouds(result, source_points, target_frame, target_stamp_ns)}
+
+    def _clouds(self, result: RegistrationResult, source_points: np.ndarray, target_frame: str,
+                target_stamp_ns: int) -> dict[str, Any]:
+        """The optional markers and aligned cloud of a registration (target frame and stamp)."""
+        T, options, flavour = result.transformation, self.options, self.flavour
+        messages: dict[str, Any] = {}
         if options.markers:
             source_matched, target_matched = result.matched_points()
             messages[CORRESPONDENCES] = correspondence_markers(
@@ -134,29 +168,40 @@ class OutputBuilder:
 
     def odometry_step(self, step: OdometryStep, points: np.ndarray, stamp_ns: int, frame_id: str) -> dict[str, Any]:
         """Messages of one odometry step: nothing for a rejection; odometry (+ /tf) for the first
-        scan and a re-initialisation; plus pose, markers, aligned cloud for an accepted registration."""
-        result = step.result
+        scan and a re-initialisation; plus the pose (the step's motion T_sj_sk with its covariance,
+        in the previous pose's sensor frame) for an estimated motion, and markers and the aligned
+        cloud when the learned registration produced it.
+
+        ``step`` holds the sensor's motion, ``points`` and ``frame_id`` are the scan's (sensor frame);
+        the odometry and /tf are the base's, T_odom_base (module docstring)."""
         if not (step.accepted or step.reinitialized):
             return {}
         messages: dict[str, Any] = {}
         twist = twist_covariance = None
-        previous = self._previous_stamp_ns  # the reference scan's: the last accepted or re-initialising one
-        if result is not None:
+        previous = self._previous_stamp_ns  # the last published pose's stamp
+        T_base_sensor = self.options.T_base_sensor
+        T_sensor_base = invert_transform(T_base_sensor)
+        if step.motion is not None:
             self.pose_covariance = compose_pose_covariance(
-                self.pose_covariance, step.pose @ invert_transform(result.transformation), result.covariance)
-            messages.update(self.registration(result, points, stamp_ns, frame_id,
-                                              stamp_ns if previous is None else previous))
+                self.pose_covariance, step.pose @ invert_transform(step.motion), step.covariance)
+            messages[POSE] = pose_with_covariance_stamped(
+                step.motion, step.covariance, stamp_ns=stamp_ns, frame_id=frame_id, flavour=self.flavour)
+            if step.result is not None and step.estimator == "learned":
+                messages.update(self._clouds(step.result, points, frame_id, stamp_ns if previous is None else previous))
             if previous is not None and stamp_ns > previous:
-                twist, twist_covariance = twist_of(result.transformation, result.covariance, (stamp_ns - previous) * 1e-9)
+                twist, twist_covariance = twist_of(
+                    T_base_sensor @ step.motion @ T_sensor_base,
+                    change_frame(step.covariance, T_base_sensor), (stamp_ns - previous) * 1e-9)
         self._previous_stamp_ns = stamp_ns
-        child = self.options.base_frame or frame_id
+        child, odom = self.options.base_frame or frame_id, self.options.odom_frame
+        T_odom_base = T_base_sensor @ step.pose @ T_sensor_base
         messages[ODOMETRY] = odometry(
-            step.pose, self.pose_covariance, stamp_ns=stamp_ns, frame_id=self.options.odom_frame,
+            T_odom_base, change_frame(self.pose_covariance, T_base_sensor), stamp_ns=stamp_ns, frame_id=odom,
             child_frame_id=child, twist=twist, twist_covariance=twist_covariance, flavour=self.flavour)
         if self.options.tf:
             messages[TF] = tf_message([transform_stamped(
-                step.pose, stamp_ns=stamp_ns, frame_id=self.options.odom_frame, child_frame_id=child,
-                flavour=self.flavour)], flavour=self.flavour)
+                T_odom_base, stamp_ns=stamp_ns, frame_id=odom, child_frame_id=child, flavour=self.flavour)],
+                flavour=self.flavour)
         return messages
 
     def diagnostics(self, level: str, text: str, values: dict[str, object], stamp_ns: int,

@@ -1,14 +1,21 @@
-"""ROS 2 parameters of ``dbenet_register`` <-> :class:`dbenet_core.config.RegistrationConfig`.
+"""ROS 2 parameters of ``dbenet_register`` <-> the configuration dataclasses.
 
-Registration parameters take their defaults from a preset of :mod:`dbenet_core.config`
-(parameter ``preset``, declared first), never from numbers written here. Distances are exposed in
-metres; where the configuration stores a multiple of the voxel size (RANSAC distance, maximum
-inlier RMSE) the default follows the effective ``voxel_size`` (declared second), so overriding the
-voxel size alone keeps the preset's proportions. Node parameters (mode, frames, QoS, publishing)
-have their defaults in :data:`NODE_PARAMETERS`.
+Every parameter sets one field of a dataclass and takes its default from that dataclass, never
+from a number written here:
 
-Parameters are read at start-up (read-only afterwards); a value outside its range or choices
-stops the node with a :class:`ParameterError` naming the parameter.
+- registration parameters: the sections of :class:`dbenet_core.config.RegistrationConfig` of the
+  preset named by parameter ``preset``;
+- ``odometry``: :class:`dbenet_core.config.OdometryConfig`;
+- ``outputs`` (frames, extrinsic, optional outputs): :class:`dbenet_ros.outputs.OutputOptions`;
+- ``node`` (mode, input guard, pairing, QoS): :class:`NodeOptions` below.
+
+:data:`PARAMETERS` says which field each parameter sets, with its description and range.
+Distances are exposed in metres; where the configuration stores a multiple of the voxel size
+(RANSAC distance, maximum inlier RMSE) the default follows the effective ``voxel_size``, so
+overriding the voxel size alone keeps the preset's proportions.
+
+Parameters are read at start-up (read-only afterwards); a value of the wrong type, outside its
+range or choices stops the node with a :class:`ParameterError` naming the parameter.
 """
 
 from __future__ import annotations
@@ -20,43 +27,39 @@ from dataclasses import dataclass
 from typing import Any
 
 from dbenet_core import config as core_config
-from dbenet_core.config import RegistrationConfig
+from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError
+from dbenet_ros.outputs import OutputOptions
 
 
 class ParameterError(InputError):
-    """A parameter value outside its choices or range; the message names the parameter."""
+    """A parameter value of the wrong type, outside its choices or range; the message names the parameter."""
 
 
 @dataclass(frozen=True)
-class ParameterSpec:
-    """One declared parameter: description, and a numeric range or a set of string choices."""
+class NodeOptions:
+    """The node's own settings (not the registration's, the odometry's or the outputs')."""
 
-    name: str
-    description: str
-    range: tuple[float, float] | None = None
-    choices: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class ConfigParameter(ParameterSpec):
-    """A parameter stored in ``RegistrationConfig.<section>.<key>``.
-
-    ``to_field(value, voxel_size)`` converts the parameter value to the stored field and
-    ``from_field(field, voxel_size)`` back (identity unless the two differ in units).
-    """
-
-    section: str = ""
-    key: str = ""
-    to_field: Callable[[Any, float], Any] = lambda value, voxel_size: value
-    from_field: Callable[[Any, float], Any] = lambda field, voxel_size: field
+    mode: str = "sequential"
+    max_input_points: int = 1_000_000
+    pair_slop: float = 0.05
+    qos_reliability: str = "reliable"
+    qos_depth: int = 2
 
 
 @dataclass(frozen=True)
-class NodeParameter(ParameterSpec):
-    """A parameter of the node itself (not of the registration pipeline), with its default."""
+class NodeParameters:
+    """Every parameter's value after declaration, as the dataclasses the code takes."""
 
-    default: Any = None
+    preset: str
+    registration: RegistrationConfig
+    odometry: OdometryConfig
+    outputs: OutputOptions
+    node: NodeOptions
+
+
+def _identity(value: Any, voxel_size: float) -> Any:
+    return value
 
 
 def _metres_to_factor(metres: float, voxel_size: float) -> float:
@@ -75,143 +78,185 @@ def _none_to_zero(field: int | None, voxel_size: float) -> int:
     return 0 if field is None else int(field)
 
 
-def _device_choice(value: str) -> str:
-    return "cuda" if value.startswith("cuda") else value
+def _to_tuple(value: Any, voxel_size: float) -> tuple[float, ...]:
+    return tuple(float(item) for item in value)
 
 
-INF = math.inf
-
-CONFIG_PARAMETERS: tuple[ConfigParameter, ...] = (
-    ConfigParameter("voxel_size", "Voxel size in metres (descriptor scale, subsampling)", (1e-4, 100.0),
-                    section="voxel", key="voxel_size"),
-    ConfigParameter("model", "Descriptor model: a shipped name (indoor, outdoor) or a checkpoint path (dbenet only)",
-                    section="descriptor", key="model"),
-    ConfigParameter("descriptor", "Descriptor: dbenet (learned) or fpfh (hand-crafted)", choices=("dbenet", "fpfh"),
-                    section="descriptor", key="name"),
-    ConfigParameter("device", "Torch device of the descriptor network: cpu or cuda[:N]", choices=("cpu", "cuda"),
-                    section="descriptor", key="device"),
-    ConfigParameter("threads", "Torch threads of the network, the feature matching and RANSAC (0: leave torch's setting, one per core by default)",
-                    (0, 1024), section="descriptor", key="threads", to_field=_count_or_none, from_field=_none_to_zero),
-    ConfigParameter("min_range", "Points closer than this to the sensor are dropped (metres)", (0.0, 1e4),
-                    section="voxel", key="min_range"),
-    ConfigParameter("max_range", "Points farther than this from the sensor are dropped (metres, .inf: none)",
-                    (0.0, INF), section="voxel", key="max_range"),
-    ConfigParameter("max_points", "Random subsample to at most this many points after range cropping (0: all)",
-                    (0, 100_000_000), section="voxel", key="max_points",
-                    to_field=_count_or_none, from_field=_none_to_zero),
-    ConfigParameter("num_keypoints", "Keypoints sampled per cloud before feature matching (0: all)",
-                    (0, 100_000_000), section="match", key="num_keypoints",
-                    to_field=_count_or_none, from_field=_none_to_zero),
-    ConfigParameter("mutual_filter", "Keep only mutual nearest-neighbour feature matches", section="match",
-                    key="mutual"),
-    ConfigParameter("ransac_max_iterations", "RANSAC iteration cap", (1, 100_000_000), section="ransac",
-                    key="max_iterations"),
-    ConfigParameter("ransac_confidence", "RANSAC confidence for early termination", (0.0, 1.0), section="ransac",
-                    key="confidence"),
-    ConfigParameter("ransac_distance", "RANSAC inlier distance (metres)", (1e-4, 100.0), section="ransac",
-                    key="distance_factor", to_field=_metres_to_factor, from_field=_factor_to_metres),
-    ConfigParameter("ransac_time_budget", "Wall-time budget of RANSAC (seconds)", (0.001, 600.0), section="ransac",
-                    key="time_budget_s"),
-    ConfigParameter("refine", "Refinement after RANSAC: none or point_to_plane (ICP)",
-                    choices=("none", "point_to_plane"), section="refine", key="method"),
-    ConfigParameter("min_inliers", "Gate: minimum RANSAC inlier count", (0, 100_000_000), section="gates",
-                    key="min_inliers"),
-    ConfigParameter("min_fitness", "Gate: minimum fitness (inliers / source points)", (0.0, 1.0), section="gates",
-                    key="min_fitness"),
-    ConfigParameter("max_inlier_rmse", "Gate: maximum inlier RMSE (metres)", (1e-4, 100.0), section="gates",
-                    key="max_inlier_rmse_factor", to_field=_metres_to_factor, from_field=_factor_to_metres),
-    ConfigParameter("max_translation", "Gate: largest jump in translation from the prior motion (metres, .inf: none)",
-                    (0.0, INF), section="gates", key="max_translation"),
-    ConfigParameter("max_rotation_deg", "Gate: largest jump in rotation from the prior motion (degrees, .inf: none)",
-                    (0.0, INF), section="gates", key="max_rotation_deg"),
-)
-
-NODE_PARAMETERS: tuple[NodeParameter, ...] = (
-    NodeParameter("mode", "sequential: odometry from 'points'; pair: register 'source_points' to 'target_points'",
-                  choices=("sequential", "pair"), default="sequential"),
-    NodeParameter("max_consecutive_rejections", "Rejections in a row before ERROR and re-initialisation",
-                  (1, 100_000), default=5),
-    NodeParameter("max_input_points", "Messages with more points than this are refused (guards memory and latency)",
-                  (1, 100_000_000), default=1_000_000),
-    NodeParameter("odom_frame", "Frame of the odometry", default="odom"),
-    NodeParameter("base_frame", "Child frame of the odometry: the frame of the input clouds (sensor frame); "
-                  "empty: the cloud's frame_id. No base->sensor extrinsic is applied", default=""),
-    NodeParameter("publish_tf", "Publish odom_frame -> base_frame on /tf (needs tf2_msgs)", default=True),
-    NodeParameter("publish_markers", "Publish the correspondences as a MarkerArray", default=True),
-    NodeParameter("publish_aligned", "Publish the source cloud transformed into the target frame", default=False),
-    NodeParameter("max_markers", "Most correspondence lines per MarkerArray", (0, 100_000), default=500),
-    NodeParameter("pair_slop", "Pair mode: largest stamp difference of a source/target pair (seconds)",
-                  (0.0, 3600.0), default=0.05),
-    NodeParameter("qos_reliability", "Input QoS: reliable, best_effort, or auto (follow the publishers)",
-                  choices=("reliable", "best_effort", "auto"), default="reliable"),
-    NodeParameter("qos_depth", "Input QoS history depth (keep last)", (1, 5), default=2),
-)
-
-PRESET_PARAMETER = ParameterSpec("preset", "Registration preset giving every default", choices=tuple(core_config.PRESETS))
-DEFAULT_PRESET = "outdoor"
+def _to_list(field: Any, voxel_size: float) -> list[float]:
+    return [float(item) for item in field]
 
 
 @dataclass(frozen=True)
-class NodeSettings:
-    """Values of :data:`NODE_PARAMETERS` (and the preset name) after declaration."""
+class ParameterSpec:
+    """One parameter: the field ``<section>.<key>`` it sets, a description, and a numeric range, a
+    set of string choices or a list length.
 
-    preset: str
-    mode: str
-    max_consecutive_rejections: int
-    max_input_points: int
-    odom_frame: str
-    base_frame: str
-    publish_tf: bool
-    publish_markers: bool
-    publish_aligned: bool
-    max_markers: int
-    pair_slop: float
-    qos_reliability: str
-    qos_depth: int
+    ``to_field(value, voxel_size)`` converts the parameter value to the stored field and
+    ``from_field(field, voxel_size)`` back (identity unless the two differ in units or type).
+    """
 
-
-def config_parameter_values(config: RegistrationConfig) -> dict[str, Any]:
-    """The registration parameters (name -> value, metres) that describe ``config``."""
-    voxel_size = config.voxel_size
-    return {
-        spec.name: spec.from_field(getattr(getattr(config, spec.section), spec.key), voxel_size)
-        for spec in CONFIG_PARAMETERS
-    }
+    name: str
+    description: str
+    section: str
+    key: str
+    range: tuple[float, float] | None = None
+    choices: tuple[str, ...] = ()
+    length: int | None = None
+    to_field: Callable[[Any, float], Any] = _identity
+    from_field: Callable[[Any, float], Any] = _identity
 
 
-def preset_parameter_values(preset: str, voxel_size: float | None = None) -> dict[str, Any]:
-    """Default registration parameters of a preset, at ``voxel_size`` when given (metres)."""
+INF = math.inf
+Spec = ParameterSpec
+
+PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
+    # registration (RegistrationConfig sections)
+    Spec("voxel_size", "Voxel size in metres (descriptor scale, subsampling)", "voxel", "voxel_size", (1e-4, 100.0)),
+    Spec("model", "Descriptor model: a shipped name (indoor, outdoor) or a checkpoint path (dbenet only)",
+         "descriptor", "model"),
+    Spec("descriptor", "Descriptor: dbenet (learned) or fpfh (hand-crafted)", "descriptor", "name",
+         choices=("dbenet", "fpfh")),
+    Spec("device", "Torch device of the descriptor network: cpu or cuda[:N]", "descriptor", "device",
+         choices=("cpu", "cuda")),
+    Spec("threads", "Torch threads of the network, the feature matching and RANSAC, set once at start-up "
+         "(0: leave torch's setting, one per core by default)", "descriptor", "threads", (0, 1024),
+         to_field=_count_or_none, from_field=_none_to_zero),
+    Spec("min_range", "Points closer than this to the sensor are dropped (metres)", "voxel", "min_range", (0.0, 1e4)),
+    Spec("max_range", "Points farther than this from the sensor are dropped (metres, .inf: none)", "voxel",
+         "max_range", (0.0, INF)),
+    Spec("max_points", "Random subsample to at most this many points after range cropping (0: all)", "voxel",
+         "max_points", (0, 100_000_000), to_field=_count_or_none, from_field=_none_to_zero),
+    Spec("num_keypoints", "Keypoints sampled per cloud before feature matching (0: all)", "match", "num_keypoints",
+         (0, 100_000_000), to_field=_count_or_none, from_field=_none_to_zero),
+    Spec("mutual_filter", "Keep only mutual nearest-neighbour feature matches", "match", "mutual"),
+    Spec("ransac_max_iterations", "RANSAC iteration cap", "ransac", "max_iterations", (1, 100_000_000)),
+    Spec("ransac_confidence", "RANSAC confidence for early termination", "ransac", "confidence", (0.0, 1.0)),
+    Spec("ransac_distance", "RANSAC inlier distance (metres)", "ransac", "distance_factor", (1e-4, 100.0),
+         to_field=_metres_to_factor, from_field=_factor_to_metres),
+    Spec("ransac_time_budget", "Wall-time budget of RANSAC (seconds)", "ransac", "time_budget_s", (0.001, 600.0)),
+    Spec("refine", "Refinement after RANSAC: none or point_to_plane (ICP)", "refine", "method",
+         choices=("none", "point_to_plane")),
+    Spec("min_inliers", "Gate: minimum RANSAC inlier count", "gates", "min_inliers", (0, 100_000_000)),
+    Spec("min_fitness", "Gate: minimum fitness (inliers / source points)", "gates", "min_fitness", (0.0, 1.0)),
+    Spec("max_inlier_rmse", "Gate: maximum inlier RMSE (metres)", "gates", "max_inlier_rmse_factor", (1e-4, 100.0),
+         to_field=_metres_to_factor, from_field=_factor_to_metres),
+    Spec("max_translation", "Jump gate: largest deviation in translation from the motion prior (metres, .inf: "
+         "none); sequential mode only, pair mode has no prior", "gates", "max_translation", (0.0, INF)),
+    Spec("max_rotation_deg", "Jump gate: largest deviation in rotation from the motion prior (degrees, .inf: "
+         "none); sequential mode only, pair mode has no prior", "gates", "max_rotation_deg", (0.0, INF)),
+    # odometry (OdometryConfig)
+    Spec("max_consecutive_rejections", "Rejections in a row before ERROR and re-initialisation", "odometry",
+         "max_consecutive_rejections", (1, 100_000)),
+    Spec("tracking", "hybrid: ICP tracking every scan, the learned registration at start-up, on keyframe checks "
+         "and on failure; learned: the learned registration on every scan", "odometry", "tracking",
+         choices=("hybrid", "learned")),
+    Spec("tracking_voxel", "Hybrid: voxel of the tracked scan (metres; the local map uses half)", "odometry",
+         "tracking_voxel", (0.01, 10.0)),
+    Spec("keyframe_distance", "Hybrid: a new keyframe (and check) every this many metres", "odometry",
+         "keyframe_distance", (0.01, 1000.0)),
+    Spec("keyframe_seconds", "Hybrid: a new keyframe (and check) at least every this many seconds", "odometry",
+         "keyframe_seconds", (0.01, 3600.0)),
+    Spec("check_tolerance", "Hybrid: keyframe check disagreement that WARNs and corrects the pose (metres)",
+         "odometry", "check_tolerance", (0.0, 100.0)),
+    Spec("check_tolerance_deg", "Hybrid: keyframe check disagreement that WARNs and corrects the pose (degrees)",
+         "odometry", "check_tolerance_deg", (0.0, 180.0)),
+    Spec("max_prior_seconds", "Longest extrapolation of the constant-velocity prior; after a longer gap the scan "
+         "is registered globally without jump gates (seconds)", "odometry", "max_prior_seconds", (0.001, 3600.0)),
+    Spec("reinitialize_on_frame_change", "Re-initialise (a new sensor) when the clouds' frame_id changes",
+         "odometry", "reinitialize_on_frame_change"),
+    # outputs (OutputOptions)
+    Spec("odom_frame", "Frame of the odometry: the base frame's pose at the first scan", "outputs", "odom_frame"),
+    Spec("base_frame", "Child frame of the odometry (REP 105 base_link); empty: the clouds' frame_id "
+         "(the sensor is the base)", "outputs", "base_frame"),
+    Spec("base_to_sensor", "Pose of the sensor (the clouds' frame) in base_frame: x y z (metres) roll pitch yaw "
+         "(radians, fixed axes X, Y, Z as in URDF rpy), i.e. the base_frame -> sensor transform",
+         "outputs", "base_to_sensor", length=6, to_field=_to_tuple, from_field=_to_list),
+    Spec("publish_tf", "Publish odom_frame -> base_frame on /tf (needs tf2_msgs)", "outputs", "tf"),
+    Spec("publish_markers", "Publish the correspondences as a MarkerArray", "outputs", "markers"),
+    Spec("publish_aligned", "Publish the source cloud transformed into the target frame", "outputs", "aligned"),
+    Spec("max_markers", "Most correspondence lines per MarkerArray", "outputs", "max_markers", (0, 100_000)),
+    # the node (NodeOptions)
+    Spec("mode", "sequential: odometry from 'points'; pair: register 'source_points' to 'target_points'",
+         "node", "mode", choices=("sequential", "pair")),
+    Spec("max_input_points", "Messages with more points than this are refused (guards memory and latency)",
+         "node", "max_input_points", (1, 100_000_000)),
+    Spec("pair_slop", "Pair mode: largest stamp difference of a source/target pair (seconds)", "node", "pair_slop",
+         (0.0, 3600.0)),
+    Spec("qos_reliability", "Input QoS: reliable, best_effort, or auto (follow the publishers)", "node",
+         "qos_reliability", choices=("reliable", "best_effort", "auto")),
+    Spec("qos_depth", "Input QoS history depth (keep last)", "node", "qos_depth", (1, 5)),
+)}
+
+PRESET_PARAMETER = ParameterSpec("preset", "Registration preset giving every registration default", "", "",
+                                 choices=tuple(core_config.PRESETS))
+DEFAULT_PRESET = "outdoor"
+REGISTRATION_SECTIONS = tuple(field.name for field in dataclasses.fields(RegistrationConfig))
+
+
+def default_sections(preset: str, voxel_size: float | None = None) -> dict[str, Any]:
+    """The default dataclass of every section: the preset's registration sections (at
+    ``voxel_size`` metres when given), ``odometry``, ``outputs`` and ``node``."""
     config = core_config.preset(preset)
     if voxel_size is not None:
         config = core_config.with_voxel_size(config, voxel_size)
-    return config_parameter_values(config)
+    sections = {name: getattr(config, name) for name in REGISTRATION_SECTIONS}
+    return {**sections, "odometry": OdometryConfig(), "outputs": OutputOptions(), "node": NodeOptions()}
+
+
+def _values_of(sections: Mapping[str, Any]) -> dict[str, Any]:
+    voxel_size = sections["voxel"].voxel_size
+    return {name: spec.from_field(getattr(sections[spec.section], spec.key), voxel_size)
+            for name, spec in PARAMETERS.items()}
+
+
+def parameter_defaults(preset: str, voxel_size: float | None = None) -> dict[str, Any]:
+    """Default value of every parameter of :data:`PARAMETERS` (parameter units: metres, degrees,
+    counts with 0 for none) with ``preset`` at ``voxel_size`` when given."""
+    return _values_of(default_sections(preset, voxel_size))
+
+
+def parameter_values(parameters: NodeParameters) -> dict[str, Any]:
+    """The parameter values (name -> value) that describe ``parameters``."""
+    registration = parameters.registration
+    sections = {name: getattr(registration, name) for name in REGISTRATION_SECTIONS}
+    return _values_of({**sections, "odometry": parameters.odometry, "outputs": parameters.outputs,
+                       "node": parameters.node})
 
 
 def _type_name(value: Any) -> str:
-    """"boolean", "integer", "number" or "string": the kind of parameter value ``value`` is."""
+    """"boolean", "integer", "number", "list" or "string": the kind of parameter value ``value`` is."""
     if isinstance(value, bool):
         return "boolean"
     if isinstance(value, int):
         return "integer"
+    if isinstance(value, (list, tuple)):
+        return "list"
     return "number" if isinstance(value, float) else "string"
 
 
 def _accepts(expected: str, value: Any) -> bool:
     if expected == "number":
         return _type_name(value) in ("integer", "number")
-    return _type_name(value) == expected and (expected != "string" or isinstance(value, str))
+    return _type_name(value) == expected
+
+
+def _device_choice(value: str) -> str:
+    return "cuda" if value.startswith("cuda") else value
 
 
 def check_value(spec: ParameterSpec, value: Any, default: Any = None) -> Any:
-    """``value`` when it has the parameter's type and is within ``spec``'s range / choices, else
-    :class:`ParameterError`.
+    """``value`` when it has the parameter's type and is within ``spec``'s range / choices / length,
+    else :class:`ParameterError` naming the parameter.
 
     The type is the type of ``default`` when given (an integer default takes integers only, a
-    number default integers or floats); choices take strings and ranges numbers in any case.
+    number default integers or floats); choices take strings, ranges numbers, lengths lists of
+    finite numbers in any case.
     """
     expected = _type_name(default) if default is not None else "string" if spec.choices else None
     if spec.range is not None and expected in (None, "string"):
         expected = "number"
+    if spec.length is not None:
+        expected = "list"
     if expected is not None and not _accepts(expected, value):
         raise ParameterError(f"parameter {spec.name!r} is {value!r} ({type(value).__name__}); expected type {expected}")
     if spec.choices:
@@ -222,58 +267,56 @@ def check_value(spec: ParameterSpec, value: Any, default: Any = None) -> Any:
         low, high = spec.range
         if isinstance(value, bool) or not low <= value <= high:
             raise ParameterError(f"parameter {spec.name!r} is {value!r}; expected a number in [{low}, {high}]")
+    if spec.length is not None:
+        numbers = all(_type_name(item) in ("integer", "number") and math.isfinite(item) for item in value)
+        if len(value) != spec.length or not numbers:
+            raise ParameterError(f"parameter {spec.name!r} is {list(value)!r}; expected {spec.length} finite numbers")
     return value
 
 
-def registration_config(preset: str, values: Mapping[str, Any]) -> RegistrationConfig:
-    """The preset's configuration with the registration parameters in ``values`` applied.
+def node_parameters(preset: str, values: Mapping[str, Any]) -> NodeParameters:
+    """The preset's configuration and the default sections with the parameters in ``values`` applied.
 
-    ``values`` maps names of :data:`CONFIG_PARAMETERS` to parameter values (metres); missing
-    names keep the preset's value. Unknown names or values out of range raise ParameterError.
+    ``values`` maps names of :data:`PARAMETERS` to parameter values; missing names keep their
+    default. Unknown names, values of the wrong type or out of range raise ParameterError.
     """
     check_value(PRESET_PARAMETER, preset)
-    specs = {spec.name: spec for spec in CONFIG_PARAMETERS}
-    unknown = set(values) - set(specs)
-    if unknown:
-        raise ParameterError(f"unknown registration parameter(s) {sorted(unknown)}; expected some of {sorted(specs)}")
-    config = core_config.preset(preset)
+    if unknown := set(values) - set(PARAMETERS):
+        raise ParameterError(f"unknown parameter(s) {sorted(unknown)}; expected some of {sorted(PARAMETERS)}")
+    voxel_size = None
     if "voxel_size" in values:
-        config = core_config.with_voxel_size(config, check_value(specs["voxel_size"], values["voxel_size"]))
-    defaults = config_parameter_values(config)
-    sections = {name: getattr(config, name) for name in {spec.section for spec in CONFIG_PARAMETERS}}
+        voxel_size = check_value(PARAMETERS["voxel_size"], values["voxel_size"], 1.0)
+    sections = default_sections(preset, voxel_size)
+    defaults, voxel_size = _values_of(sections), sections["voxel"].voxel_size
+    changes: dict[str, dict[str, Any]] = {}
     for name, value in values.items():
-        spec = specs[name]
-        if name == "voxel_size":
-            continue
-        field = spec.to_field(check_value(spec, value, defaults[name]), config.voxel_size)
-        sections[spec.section] = dataclasses.replace(sections[spec.section], **{spec.key: field})
-    return config.replace(**sections)
+        spec = PARAMETERS[name]
+        if name != "voxel_size":
+            field = spec.to_field(check_value(spec, value, defaults[name]), voxel_size)
+            changes.setdefault(spec.section, {})[spec.key] = field
+    sections.update({name: dataclasses.replace(sections[name], **fields) for name, fields in changes.items()})
+    outputs = sections["outputs"]
+    if any(outputs.base_to_sensor) and not outputs.base_frame:
+        raise ParameterError(f"parameter 'base_to_sensor' is {list(outputs.base_to_sensor)} but 'base_frame' is "
+                             "empty: name the base frame the extrinsic leads to (e.g. base_link)")
+    registration = RegistrationConfig(**{name: sections[name] for name in REGISTRATION_SECTIONS})
+    return NodeParameters(preset, registration, sections["odometry"], outputs, sections["node"])
 
 
-def check_node_values(values: Mapping[str, Any]) -> dict[str, Any]:
-    """``values`` (names of :data:`NODE_PARAMETERS` -> values) after :func:`check_value` against each
-    parameter's type and range; unknown names raise ParameterError."""
-    specs = {spec.name: spec for spec in NODE_PARAMETERS}
-    if unknown := set(values) - set(specs):
-        raise ParameterError(f"unknown node parameter(s) {sorted(unknown)}; expected some of {sorted(specs)}")
-    return {name: check_value(specs[name], value, specs[name].default) for name, value in values.items()}
+def declare_parameters(node: Any) -> NodeParameters:
+    """Declare every parameter on an rclpy ``node`` (with its description, range or choices) and
+    return their values.
 
-
-def declare_parameters(node: Any) -> tuple[NodeSettings, RegistrationConfig]:
-    """Declare every parameter on an rclpy ``node`` and return the node settings and the configuration.
-
-    Declaration order matters: ``preset`` first, then ``voxel_size``, so that the defaults of the
-    remaining registration parameters come from that preset at that voxel size.
+    ``preset`` is declared first and ``voxel_size`` second, so that the defaults of the other
+    parameters come from that preset at that voxel size.
     """
     preset = check_value(PRESET_PARAMETER, _declare(node, PRESET_PARAMETER, DEFAULT_PRESET))
-    voxel_spec = CONFIG_PARAMETERS[0]
-    voxel_size = check_value(voxel_spec, _declare(node, voxel_spec, preset_parameter_values(preset)["voxel_size"]))
-    defaults = preset_parameter_values(preset, voxel_size)
-    values = {spec.name: check_value(spec, _declare(node, spec, defaults[spec.name]), defaults[spec.name])
-              for spec in CONFIG_PARAMETERS[1:]}
-    values["voxel_size"] = voxel_size
-    settings = check_node_values({spec.name: _declare(node, spec, spec.default) for spec in NODE_PARAMETERS})
-    return NodeSettings(preset=preset, **settings), registration_config(preset, values)
+    voxel_spec = PARAMETERS["voxel_size"]
+    voxel_default = parameter_defaults(preset)["voxel_size"]
+    voxel_size = check_value(voxel_spec, _declare(node, voxel_spec, voxel_default), voxel_default)
+    defaults = parameter_defaults(preset, voxel_size)
+    values = {name: _declare(node, spec, defaults[name]) for name, spec in PARAMETERS.items() if name != "voxel_size"}
+    return node_parameters(preset, {**values, "voxel_size": voxel_size})
 
 
 def _declare(node: Any, spec: ParameterSpec, default: Any) -> Any:
@@ -282,6 +325,8 @@ def _declare(node: Any, spec: ParameterSpec, default: Any) -> Any:
     descriptor = ParameterDescriptor(description=spec.description, read_only=True)
     if spec.choices:
         descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
+    if spec.length is not None:
+        descriptor.additional_constraints = f"{spec.length} numbers"
     if spec.range is not None and isinstance(default, int) and not isinstance(default, bool):
         descriptor.integer_range = [IntegerRange(from_value=int(spec.range[0]), to_value=int(spec.range[1]), step=0)]
     elif spec.range is not None:
@@ -289,4 +334,5 @@ def _declare(node: Any, spec: ParameterSpec, default: Any) -> Any:
         descriptor.floating_point_range = [
             FloatingPointRange(from_value=float(spec.range[0]), to_value=float(spec.range[1]), step=0.0)
         ]
-    return node.declare_parameter(spec.name, default, descriptor).value
+    value = node.declare_parameter(spec.name, default, descriptor).value
+    return list(value) if spec.length is not None else value

@@ -3,24 +3,30 @@
 Modes (parameter ``mode``):
 
 - ``sequential``: subscribes ``points``; registers each scan to the previous accepted scan through
-  :class:`dbenet_core.odometry.Odometry` and publishes ``odometry`` (T_odom_sensor, the pose
-  of the clouds' frame; see ``base_frame``),
+  :class:`dbenet_core.odometry.Odometry` and publishes ``odometry`` (T_odom_base: the sensor's
+  motion moved to ``base_frame`` through the extrinsic ``base_to_sensor``, see
+  :mod:`dbenet_ros.outputs`),
   ``pose`` (T_target_source of the last registration, in the previous scan's frame),
   ``correspondences``, optional ``aligned_points``, ``/diagnostics`` and ``/tf``.
 - ``pair``: subscribes ``source_points`` and ``target_points``, pairs them by header stamp within
-  ``pair_slop`` and publishes ``pose`` (T_target_source in the target frame, source stamp),
+  ``pair_slop`` and publishes ``pose`` (T_target_source in the target frame, source stamp; there is
+  no prior, so the jump gates do not apply),
   ``correspondences``, optional ``aligned_points`` and ``/diagnostics``.
 
 Callbacks only store the newest message in a latest-wins slot; a worker thread registers it, so
-no backlog builds up and overwritten messages are counted as dropped. Every output stamp is the
-input header stamp (wall time is only used for latency figures), so ``use_sim_time`` and bag
-replays behave. A registration that fails a gate is never published as a pose; a message that
+no backlog builds up and overwritten messages are counted as dropped. Torch's thread count is set
+once, at start-up, before the worker starts; shutting down (SIGINT / SIGTERM) goes in order: stop
+accepting messages, wait for the worker to publish the frame in progress, then destroy the node.
+Every output stamp is the input header stamp (wall time is only used for latency figures), so
+``use_sim_time`` and bag replays behave. A registration that fails a gate is never published as a pose; a message that
 cannot be used (empty, non-finite, missing fields, too large) yields a diagnostic and no pose.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import signal
 import sys
 import threading
 import time
@@ -37,9 +43,10 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from dbenet_core.errors import InputError
-from dbenet_core.features import descriptor_model
+from dbenet_core.features import descriptor_model, set_torch_threads
 from dbenet_core.odometry import Odometry
 from dbenet_core.registration import register
 from dbenet_ros.outputs import (
@@ -50,12 +57,10 @@ from dbenet_ros.outputs import (
     POSE,
     TF,
     OutputBuilder,
-    OutputOptions,
     result_values,
-    step_status,
-    step_values,
 )
 from dbenet_ros.params import declare_parameters
+from dbenet_ros.sequential import SequentialStep
 from msg_tools.messages import rclpy_message_class, stamp_ns_of
 from msg_tools.pairing import ApproxTimePairer
 from msg_tools.pointcloud2 import decode_pointcloud2
@@ -66,6 +71,8 @@ PROFILE_FILE = "fastdds_large_data.xml"
 QOS_CHECK_PERIOD_S = 1.0
 OUTPUT_DEPTH = 10
 TF_DEPTH = 100
+SPIN_PERIOD_S = 0.1
+SHUTDOWN_LOG_PERIOD_S = 5.0
 
 T = TypeVar("T")
 
@@ -114,8 +121,10 @@ class LatestSlot(Generic[T]):
         self.dropped = 0
 
     def put(self, item: T) -> None:
-        """Hold ``item``, replacing (and counting as dropped) an item not taken yet."""
+        """Hold ``item``, replacing (and counting as dropped) an item not taken yet; ignored once closed."""
         with self._condition:
+            if self._closed:
+                return
             if self._item is not None:
                 self.dropped += 1
             self._item = item
@@ -130,20 +139,24 @@ class LatestSlot(Generic[T]):
             return item
 
     def close(self) -> None:
-        """Close the slot: :meth:`take` returns the item still held, if any, then None."""
+        """Close the slot: an item not taken yet is dropped (and counted), :meth:`take` returns None."""
         with self._condition:
             self._closed = True
+            if self._item is not None:
+                self.dropped += 1
+            self._item = None
             self._condition.notify_all()
 
 
 @dataclass
 class Scan:
     """One input message, the wall time it arrived (seconds, for latency only) and, once decoded,
-    its points ``[N, 3]`` (metres, message frame)."""
+    its points ``[N, 3]`` (metres, message frame) and per-point times (seconds) when it has them."""
 
     msg: Any
     received_at: float
     points: np.ndarray | None = None
+    times: np.ndarray | None = None
 
     @property
     def stamp_ns(self) -> int:
@@ -181,8 +194,16 @@ class InputSubscription:
         initial = ReliabilityPolicy.BEST_EFFORT if reliability == "best_effort" else ReliabilityPolicy.RELIABLE
         self.reliability = initial
         self._subscription = self._subscribe(initial)
+        self._timer = None
         if self._auto:
-            node.create_timer(QOS_CHECK_PERIOD_S, self.follow_publishers, clock=Clock(clock_type=ClockType.STEADY_TIME))
+            self._timer = node.create_timer(QOS_CHECK_PERIOD_S, self.follow_publishers,
+                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def close(self) -> None:
+        """Stop receiving: destroy the subscription (and the QoS check timer)."""
+        if self._timer is not None:
+            self._node.destroy_timer(self._timer)
+        self._node.destroy_subscription(self._subscription)
 
     def _subscribe(self, reliability: ReliabilityPolicy) -> Any:
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth, reliability=reliability)
@@ -206,7 +227,10 @@ class RegisterNode(Node):
 
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
-        self.settings, self.config = declare_parameters(self)
+        self.parameters = declare_parameters(self)
+        self.settings, self.config = self.parameters.node, self.parameters.registration
+        # Process-wide and per thread once used: set before the worker thread makes its first torch call.
+        set_torch_threads(self.config.descriptor.threads)
         if self.config.descriptor.name == "dbenet":
             descriptor_model(self.config)
         self._slot: LatestSlot[tuple[Scan, Scan | None]] = LatestSlot()
@@ -218,8 +242,9 @@ class RegisterNode(Node):
         self._worker = threading.Thread(target=self._run, name="dbenet_register_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(
-            f"mode {self.settings.mode}, preset {self.settings.preset}, descriptor {self.config.descriptor.name}, "
+            f"mode {self.settings.mode}, preset {self.parameters.preset}, descriptor {self.config.descriptor.name}, "
             f"voxel {self.config.voxel_size} m, input QoS {self.settings.qos_reliability} depth {self.settings.qos_depth}"
+            + (", no jump gates (pair mode has no prior)" if self.settings.mode == "pair" else "")
         )
 
     @property
@@ -233,15 +258,15 @@ class RegisterNode(Node):
         return self._slot.dropped + (self._pairer.dropped if self.settings.mode == "pair" else 0)
 
     def _create_publishers(self) -> None:
-        settings = self.settings
+        options = self.parameters.outputs
         topics = {POSE: "geometry_msgs/msg/PoseWithCovarianceStamped", DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray"}
-        if settings.publish_markers:
+        if options.markers:
             topics[CORRESPONDENCES] = "visualization_msgs/msg/MarkerArray"
-        if settings.publish_aligned:
+        if options.aligned:
             topics[ALIGNED_POINTS] = "sensor_msgs/msg/PointCloud2"
-        if settings.mode == "sequential":
+        if self.settings.mode == "sequential":
             topics[ODOMETRY] = "nav_msgs/msg/Odometry"
-        publish_tf = settings.publish_tf and settings.mode == "sequential"
+        publish_tf = options.tf and self.settings.mode == "sequential"
         if publish_tf:
             try:
                 rclpy_message_class("tf2_msgs/msg/TFMessage")
@@ -256,9 +281,7 @@ class RegisterNode(Node):
             topic: self.create_publisher(rclpy_message_class(msgtype), topic, TF_DEPTH if topic == TF else OUTPUT_DEPTH)
             for topic, msgtype in topics.items()
         }
-        self._outputs = OutputBuilder(OutputOptions(
-            odom_frame=settings.odom_frame, base_frame=settings.base_frame, markers=settings.publish_markers,
-            aligned=settings.publish_aligned, tf=publish_tf, max_markers=settings.max_markers))
+        self._outputs = OutputBuilder(dataclasses.replace(options, tf=publish_tf))
 
     def _publish(self, messages: dict[str, Any]) -> None:
         for topic, msg in messages.items():
@@ -271,7 +294,8 @@ class RegisterNode(Node):
             return InputSubscription(self, topic, callback, settings.qos_reliability, settings.qos_depth)
 
         if settings.mode == "sequential":
-            self._odometry = Odometry(self.config, settings.max_consecutive_rejections)
+            self._sequential = SequentialStep(Odometry(self.config, self.parameters.odometry, asynchronous=True),
+                                              self._outputs)
             return [subscribe("points", self._offer_scan)]
         self._pairer = ApproxTimePairer(settings.pair_slop)
         return [
@@ -290,10 +314,23 @@ class RegisterNode(Node):
         if pair is not None:
             self._slot.put(pair)
 
-    def destroy_node(self) -> None:
-        """Stop the worker (after the frame in progress), then destroy the node."""
+    def stop(self) -> None:
+        """Stop in order: stop accepting messages (inputs destroyed, a message not taken yet
+        dropped), then wait until the worker has published the frame in progress and ended."""
+        for subscription in self._inputs:
+            subscription.close()
+        self._inputs = []
         self._slot.close()
-        self._worker.join(timeout=30.0)
+        self._worker.join(timeout=SHUTDOWN_LOG_PERIOD_S)
+        while self._worker.is_alive():
+            self.get_logger().info("shutting down: waiting for the frame in progress")
+            self._worker.join(timeout=SHUTDOWN_LOG_PERIOD_S)
+        if self.settings.mode == "sequential":
+            self._sequential.close()
+
+    def destroy_node(self) -> None:
+        """:meth:`stop`, then destroy the node: never while the worker may still publish."""
+        self.stop()
         super().destroy_node()
 
     def _run(self) -> None:
@@ -325,24 +362,27 @@ class RegisterNode(Node):
             raise InputRejected(
                 f"{num_points} points in the message, more than max_input_points={self.settings.max_input_points}"
             )
-        scan.points = decode_pointcloud2(msg).xyz
+        cloud = decode_pointcloud2(msg)
+        scan.points, scan.times = cloud.xyz, cloud.time
         return scan.points
 
     def _warn_on_frame_mismatch(self, frame_id: str) -> None:
-        """Warn once when ``base_frame`` names another frame than the clouds' (no extrinsic is applied)."""
-        base_frame = self.settings.base_frame
-        if base_frame and base_frame != frame_id and not self._frame_warning_given:
+        """Warn once when ``base_frame`` names another frame than the clouds' and no extrinsic is set."""
+        options = self.parameters.outputs
+        base_frame = options.base_frame
+        identity = not any(options.base_to_sensor)
+        if base_frame and base_frame != frame_id and identity and not self._frame_warning_given:
             self._frame_warning_given = True
             self.get_logger().warning(
-                f"base_frame {base_frame!r} differs from the clouds' frame_id {frame_id!r}: the odometry is the "
-                f"pose of {frame_id!r} (no base->sensor extrinsic is applied), published as {base_frame!r}")
+                f"base_frame {base_frame!r} differs from the clouds' frame_id {frame_id!r} but base_to_sensor is "
+                f"the identity: the odometry treats {frame_id!r} as sitting at the origin of {base_frame!r}")
 
     def _process_scan(self, scan: Scan) -> None:
         self._warn_on_frame_mismatch(scan.frame_id)
         points = self._points_of(scan)
-        step = self._odometry.register_frame(points, scan.stamp_ns * 1e-9)
-        self._publish(self._outputs.odometry_step(step, points, scan.stamp_ns, scan.frame_id))
-        self._report(scan, *step_status(step, self.settings.max_consecutive_rejections), step_values(step))
+        report = self._sequential.process(points, scan.stamp_ns, scan.frame_id, scan.times)
+        self._publish(report.messages)
+        self._report(scan, report.level, report.text, report.values)
 
     def _process_pair(self, source: Scan, target: Scan) -> None:
         result = register(self._points_of(source), self._points_of(target), self.config)
@@ -368,10 +408,29 @@ class RegisterNode(Node):
             self.get_logger().warning(f"stamp {scan.stamp_ns}: {text}")
 
 
+def stop_on_signals(stop: threading.Event) -> None:
+    """Set ``stop`` on the first SIGINT / SIGTERM; a second one acts as if no handler were set
+    (KeyboardInterrupt / termination), for a shutdown that hangs."""
+    previous = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
+
+    def request_stop(number: int, frame: Any) -> None:
+        stop.set()
+        for restored, handler in previous.items():
+            signal.signal(restored, handler)
+
+    for number in previous:
+        signal.signal(number, request_stop)
+
+
 def main(args: list[str] | None = None) -> int:
-    """Run ``dbenet_register`` until shut down (Ctrl-C / SIGTERM); ROS arguments via ``--ros-args``."""
+    """Run ``dbenet_register`` until SIGINT / SIGTERM; ROS arguments via ``--ros-args``.
+
+    rclpy's own signal handlers are off: they shut the context down at once, under a worker that is
+    still publishing. Here a signal only ends the spinning; the node then stops in order
+    (:meth:`RegisterNode.destroy_node`) before the context is shut down.
+    """
     profile = use_large_data_profile()
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     logger = rclpy.logging.get_logger(NODE_NAME)
     try:
         node = RegisterNode()
@@ -381,14 +440,19 @@ def main(args: list[str] | None = None) -> int:
         return 2
     if profile is not None:
         logger.info(f"Fast DDS profile for large data: {profile}")
+    stop = threading.Event()
+    stop_on_signals(stop)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+    except ExternalShutdownException:
         pass
     finally:
+        executor.remove_node(node)
         node.destroy_node()
+        logger.info("stopped")
         rclpy.try_shutdown()
     return 0
 

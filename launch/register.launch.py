@@ -5,6 +5,9 @@ FASTDDS_DEFAULT_PROFILES_FILE is set (register_node.use_large_data_profile).
 
     ros2 launch dbenet_ros register.launch.py points:=/kitti/velo/pointcloud
     ros2 launch dbenet_ros register.launch.py mode:=pair params_file:=/path/to/params.yaml
+
+The params file's jump gates (max_translation, max_rotation_deg) bound the deviation from the
+sequential mode's motion prior; in pair mode there is no prior and they do not apply.
 """
 
 from pathlib import Path

@@ -7,6 +7,7 @@ import os
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import math  # noqa: E402
+import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -25,16 +26,19 @@ from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 
 from dbenet_core import config as core_config  # noqa: E402
 from dbenet_core.checkpoints import CheckpointError  # noqa: E402
-from dbenet_core.geometry import transform_errors  # noqa: E402
+from dbenet_core.config import OdometryConfig  # noqa: E402
+from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_from_xyz_rpy, transform_points  # noqa: E402
 from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.synthetic import generate_drive  # noqa: E402
-from dbenet_ros.outputs import twist_of  # noqa: E402
-from dbenet_ros.params import CONFIG_PARAMETERS, ParameterError, preset_parameter_values, registration_config  # noqa: E402
+from dbenet_core.odometry import OdometryStep  # noqa: E402
+from dbenet_ros.outputs import ODOMETRY, OutputBuilder, OutputOptions, twist_of  # noqa: E402
+from dbenet_ros.params import PARAMETERS, ParameterError, node_parameters, parameter_defaults, parameter_values  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
 from dbenet_ros.register_node import PROFILE_VARIABLES, RegisterNode, use_large_data_profile  # noqa: E402
 from msg_tools.messages import stamp_ns_of  # noqa: E402
 from msg_tools.pointcloud2 import encode_pointcloud2  # noqa: E402
 from msg_tools.poses import pose_msg_to_matrix  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 63
@@ -153,8 +157,8 @@ def test_sequential_mode_follows_a_synthetic_drive_with_sim_time(context, drive)
     assert all(msg.twist.twist.linear.x > 1.0 for msg in odometry[1:]), "the car drives forward at several m/s"
     markers = probe.outputs("correspondences")
     assert markers and all(m.header.frame_id == FRAME for array in markers for m in array.markers)
-    assert [stamp_ns_of(array.markers[0].header) for array in markers] == stamps[:-1], \
-        "markers lie in the reference (previous) scan's frame and carry its stamp"
+    assert set(stamp_ns_of(array.markers[0].header) for array in markers) <= set(stamps[:-1]), \
+        "markers (of the learned registrations) lie in the reference (previous) scan's frame and carry its stamp"
     assert any(len(m.points) > 0 for array in markers for m in array.markers)
 
 
@@ -207,16 +211,16 @@ def test_bad_messages_give_diagnostics_and_no_pose_and_the_node_goes_on(context,
         "one point": np.ones((1, 3), np.float32),
         "two million points": rng.uniform(-50, 50, (2_000_000, 3)).astype(np.float32),
     }
-    first, last = START_NS, START_NS + 10 * 10**9
+    first, last = START_NS, START_NS + 200_000_000  # within max_prior_seconds: no gap warning
     with running(context, **FAST) as (node, probe):
         probe.publish("points", drive.scans[0], first)
         probe.wait_status(first)
         levels = {}
         for k, (name, points) in enumerate(bad.items(), start=1):
-            stamp = first + k * 10**9
+            stamp = first + k * 10_000_000
             probe.publish("points", points, stamp)
             levels[name] = probe.wait_status(stamp)
-        missing_stamp = first + 9 * 10**9
+        missing_stamp = first + 9 * 10_000_000
         probe.publishers["points"].publish(_cloud_without_z(100, missing_stamp))
         levels["missing z"] = probe.wait_status(missing_stamp)
         probe.publish("points", drive.scans[1], last)
@@ -291,9 +295,8 @@ def test_parameters_load_from_the_shipped_params_file(context) -> None:
         for name, value in values.items():
             assert node.get_parameter(name).value == value, name
         assert node.config.descriptor.name == "fpfh", "-p after the params file overrides the preset"
-        registration_values = {k: v for k, v in values.items() if k in {spec.name for spec in CONFIG_PARAMETERS}}
-        registration_values["descriptor"] = "fpfh"
-        assert node.config == registration_config(values["preset"], registration_values)
+        given = {name: value for name, value in values.items() if name != "preset"}
+        assert node.parameters == node_parameters(values["preset"], {**given, "descriptor": "fpfh"})
         assert node.settings.mode == values["mode"] and node.settings.qos_depth == values["qos_depth"]
         voxel, depth = node.describe_parameters(["voxel_size", "qos_depth"])
         assert voxel.description and voxel.read_only and voxel.floating_point_range[0].from_value > 0
@@ -302,11 +305,38 @@ def test_parameters_load_from_the_shipped_params_file(context) -> None:
         node.destroy_node()
 
 
-@pytest.mark.parametrize(("name", "value"), [("voxel_size", -1.0), ("qos_depth", 50), ("descriptor", "sift"),
-                                             ("max_consecutive_rejections", 0), ("device", "tpu")])
-def test_out_of_range_parameters_refuse_to_start(context, name, value) -> None:
-    with pytest.raises((ParameterError, rclpy.exceptions.ParameterException)):
+@pytest.mark.parametrize(("name", "value"), [
+    ("voxel_size", -1.0), ("qos_depth", 50), ("descriptor", "sift"), ("max_consecutive_rejections", 0),
+    ("device", "tpu"), ("voxel_size", "abc"), ("base_to_sensor", [1.0, 0.0, 0.0]), ("base_to_sensor", [1, 0, 0, 0, 0, 0]),
+    ("base_to_sensor", [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]),  # an extrinsic to an unnamed base frame
+])
+def test_bad_parameters_refuse_to_start_with_an_error_naming_the_parameter(context, name, value) -> None:
+    with pytest.raises((ParameterError, rclpy.exceptions.ParameterException), match=rf"\b{name}\b"):
         RegisterNode(context=context, parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_parameters_map_to_their_configuration_fields_and_back() -> None:
+    """Every parameter's default is its dataclass field's; a value set comes back from the configuration."""
+    outdoor = core_config.preset("outdoor")
+    assert node_parameters("outdoor", {}).registration == outdoor
+    defaults = parameter_defaults("outdoor")
+    assert defaults["ransac_distance"] == pytest.approx(outdoor.ransac_distance)
+    assert defaults["max_points"] == 0 and defaults["max_range"] == outdoor.voxel.max_range
+    assert defaults["max_consecutive_rejections"] == OdometryConfig().max_consecutive_rejections
+    assert defaults["max_markers"] == OutputOptions().max_markers and defaults["base_to_sensor"] == [0.0] * 6
+    coarse = parameter_defaults("indoor", voxel_size=0.05)
+    assert coarse["ransac_distance"] == pytest.approx(core_config.preset("indoor").ransac.distance_factor * 0.05)
+    changed = {"voxel_size": 0.1, "ransac_distance": 0.3, "max_points": 5000, "max_consecutive_rejections": 3,
+               "base_frame": "base_link", "base_to_sensor": [0.5, 0.0, 1.5, 0.0, 0.1, 3.0], "publish_tf": False,
+               "qos_depth": 4, "mode": "pair", "threads": 1}
+    parameters = node_parameters("indoor", changed)
+    assert parameters.registration.ransac_distance == pytest.approx(0.3) and parameters.registration.voxel.max_points == 5000
+    assert parameters.odometry.max_consecutive_rejections == 3 and parameters.outputs.tf is False
+    expected, values = {**parameter_defaults("indoor", 0.1), **changed}, parameter_values(parameters)
+    assert values.keys() == expected.keys() == PARAMETERS.keys()
+    assert all(values[k] == (pytest.approx(v) if isinstance(v, float) else v) for k, v in expected.items())
+    with pytest.raises(ParameterError, match="unknown parameter"):
+        node_parameters("outdoor", {"voxel": 1.0})
 
 
 def test_the_dbenet_descriptor_without_weights_refuses_to_start(context, tmp_path) -> None:
@@ -331,21 +361,6 @@ def test_the_launch_file_is_valid_python_with_a_launch_description() -> None:
     source = (REPO / "launch" / "register.launch.py").read_text()
     compile(source, "register.launch.py", "exec")
     assert "def generate_launch_description()" in source and 'executable="register_node"' in source
-
-
-def test_parameter_defaults_come_from_the_preset() -> None:
-    outdoor = core_config.preset("outdoor")
-    assert registration_config("outdoor", {}) == outdoor
-    values = preset_parameter_values("outdoor")
-    assert values["ransac_distance"] == pytest.approx(outdoor.ransac_distance)
-    assert values["max_points"] == 0 and values["max_range"] == outdoor.voxel.max_range
-    coarse = preset_parameter_values("indoor", voxel_size=0.05)
-    assert coarse["ransac_distance"] == pytest.approx(core_config.preset("indoor").ransac.distance_factor * 0.05)
-    config = registration_config("indoor", {"voxel_size": 0.1, "ransac_distance": 0.3, "max_points": 5000})
-    assert config.ransac_distance == pytest.approx(0.3) and config.voxel.max_points == 5000
-    assert math.isinf(registration_config("indoor", {}).gates.max_translation)
-    with pytest.raises(ParameterError, match="unknown registration parameter"):
-        registration_config("outdoor", {"voxel": 1.0})
 
 
 def test_the_worker_survives_a_failing_diagnostics_publisher(context, drive) -> None:
@@ -384,3 +399,121 @@ def test_the_odometry_twist_is_expressed_in_the_child_frame() -> None:
     assert np.allclose(T_previous_current[:3, :3] @ twist[:3] * 0.5, T_previous_current[:3, 3])
     assert np.allclose(twist[3:], (0.0, 0.0, math.pi))
     assert np.allclose(np.diag(twist_covariance), np.array([4.0, 1.0, 9.0, 0.2, 0.1, 0.3]) / 0.25)
+
+
+def test_pair_mode_with_the_shipped_jump_gates_accepts_a_pair_30m_and_90deg_apart(context, drive) -> None:
+    """The YAML's jump gates (5 m, 20 deg) are for the sequential prior; a pair has none. The target
+    is the same street seen from 30 m away and turned 90 deg (the ranges are not cropped: the moved
+    cloud has no sensor at its origin)."""
+    params_file = REPO / "config" / "register_node.yaml"
+    T_target_source = make_transform(Rotation.from_euler("z", 90, degrees=True).as_matrix(), (30.0, 0.0, 0.0))
+    scan = drive.scans[0]
+    source, target = scan[::2], transform_points(scan[1::2], T_target_source)
+    node = RegisterNode(context=context, cli_args=[
+        "--ros-args", "--params-file", str(params_file), "-p", "mode:=pair", "-p", "descriptor:=fpfh",
+        "-p", "voxel_size:=0.5", "-p", "min_range:=0.0", "-p", "max_range:=.inf"])
+    probe = Probe(context, ReliabilityPolicy.RELIABLE)
+    try:
+        assert node.config.gates.max_translation == 5.0 and node.config.gates.max_rotation_deg == 20.0
+        with BackgroundSpinner([node, probe.node], context=context):
+            inputs = [probe.publishers[topic] for topic in ("source_points", "target_points")]
+            assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in inputs), 10.0)
+            assert wait_until(lambda: probe.recorder.subscriptions[list(OUTPUTS).index("pose")].get_publisher_count() > 0, 10.0)
+            probe.publish("target_points", target, START_NS, "target_frame")
+            probe.publish("source_points", source, START_NS, "source_frame")
+            status = probe.wait_status(START_NS)
+            assert wait_until(lambda: len(probe.outputs("pose")) == 1, 5.0), status.message
+    finally:
+        probe.node.destroy_node()
+        node.destroy_node()
+    assert level_of(status) == 0, status.message
+    rotation_error, translation_error = transform_errors(pose_msg_to_matrix(probe.outputs("pose")[0].pose.pose),
+                                                         T_target_source)
+    assert translation_error < 0.2 and rotation_error < 1.0, (translation_error, rotation_error)
+
+
+BASE_TO_SENSOR = [1.2, -0.4, 1.8, 0.03, -0.05, math.pi / 2]  # x y z (m), roll pitch yaw (rad): yawed 90 deg
+
+
+def test_sequential_odometry_is_the_base_pose_through_the_extrinsic(context, drive) -> None:
+    """odom is the base at the first scan: T_odom_base_k = E T_s0_sk E^-1 with E = T_base_sensor,
+    against the drive's exact sensor poses; the twist is the base's (the sensor looks along base +y)."""
+    count = 6
+    stamps = [stamp_of(drive, i) for i in range(count)]
+    with running(context, base_frame="base_link", base_to_sensor=BASE_TO_SENSOR, **REFINED) as (node, probe):
+        for index, stamp in enumerate(stamps):
+            probe.publish("points", drive.scans[index], stamp)
+            assert level_of(probe.wait_status(stamp)) == 0, probe.status_for(stamp).message
+        assert wait_until(lambda: len(probe.outputs("odometry")) == count, 5.0)
+        odometry = probe.outputs("odometry")
+
+    E = transform_from_xyz_rpy(BASE_TO_SENSOR)
+    sensor_truth = np.linalg.inv(drive.poses[0]) @ drive.poses[:count]
+    assert all(msg.header.frame_id == "odom" and msg.child_frame_id == "base_link" for msg in odometry)
+    for msg, truth in zip(odometry, sensor_truth):
+        rotation_error, translation_error = transform_errors(pose_msg_to_matrix(msg.pose.pose), E @ truth @ np.linalg.inv(E))
+        assert translation_error < 0.02 and rotation_error < 0.2, (translation_error, rotation_error)
+    assert all(msg.twist.twist.linear.y > 1.0 and abs(msg.twist.twist.linear.x) < 0.5 for msg in odometry[1:])
+
+
+def test_the_odometry_covariance_follows_the_extrinsic_by_the_adjoint() -> None:
+    """Sample the sensor's motion from its covariance (a small motion on the left, sensor frame),
+    move every sample to the base through the extrinsic and compare the base poses' spread (on the
+    left, odom frame) with the published covariance."""
+    rng = np.random.default_rng(0)
+    motion = make_transform(Rotation.from_euler("zy", [10.0, 3.0], degrees=True).as_matrix(), (2.0, 0.3, 0.1))
+    root = rng.normal(size=(6, 6)) * 1e-3
+    covariance = root @ root.T + np.diag([4e-6, 1e-6, 9e-6, 1e-7, 2e-7, 1e-7])
+    builder = OutputBuilder(OutputOptions(base_frame="base_link", base_to_sensor=tuple(BASE_TO_SENSOR), tf=False,
+                                          markers=False))
+    first = OdometryStep(np.eye(4), True, False, 0)
+    step = OdometryStep(motion, True, False, 0, estimator="tracking", motion=motion, covariance=covariance)
+    builder.odometry_step(first, np.zeros((0, 3)), START_NS, FRAME)
+    published = builder.odometry_step(step, np.zeros((0, 3)), START_NS + 10**8, FRAME)[ODOMETRY]
+    E = transform_from_xyz_rpy(BASE_TO_SENSOR)
+    base = E @ motion @ invert_transform(E)
+    samples = rng.multivariate_normal(np.zeros(6), covariance, size=20000)
+    perturbations = np.tile(np.eye(4), (len(samples), 1, 1))
+    perturbations[:, :3, :3] = Rotation.from_rotvec(samples[:, 3:]).as_matrix()
+    perturbations[:, :3, 3] = samples[:, :3]
+    moved = E @ perturbations @ motion @ invert_transform(E) @ invert_transform(base)
+    deltas = np.concatenate([moved[:, :3, 3], Rotation.from_matrix(moved[:, :3, :3]).as_rotvec()], axis=1)
+    expected = np.cov(deltas.T)
+    got = np.reshape(published.pose.covariance, (6, 6))
+    assert np.linalg.norm(got - expected) < 0.05 * np.linalg.norm(expected)
+    assert np.linalg.norm(got - covariance) > 0.5 * np.linalg.norm(expected), "the lever arm changes the covariance"
+
+
+def test_sigint_stops_in_order_the_frame_in_progress_is_published(drive) -> None:
+    """A SIGINT while a scan registers (RANSAC held to its 1.5 s budget): the node stops taking
+    input, waits for the worker to publish that scan's outputs, then exits 0 with no error."""
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID + 2)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "dbenet_ros.register_node", "--ros-args", "-p", "descriptor:=fpfh",
+         "-p", "voxel_size:=0.5", "-p", "tracking:=learned", "-p", "ransac_confidence:=1.0",
+         "-p", "ransac_max_iterations:=100000000", "-p", "ransac_time_budget:=1.5", "-p", "refine:=none"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        env={**os.environ, "ROS_DOMAIN_ID": str(DOMAIN_ID + 2)})
+    probe = Probe(context, ReliabilityPolicy.RELIABLE)
+    first, second = stamp_of(drive, 0), stamp_of(drive, 1)
+    try:
+        with BackgroundSpinner([probe.node], context=context):
+            assert wait_until(lambda: probe.publishers["points"].get_subscription_count() > 0, 60.0)
+            assert wait_until(lambda: probe.recorder.subscriptions[list(OUTPUTS).index("/diagnostics")]
+                              .get_publisher_count() > 0, 10.0)
+            probe.publish("points", drive.scans[0], first)
+            probe.wait_status(first)  # warm: the next scan arrives at once and registers for 1.5 s
+            probe.publish("points", drive.scans[1], second)
+            time.sleep(0.5)
+            process.send_signal(signal.SIGINT)
+            output, _ = process.communicate(timeout=30)
+            assert wait_until(lambda: probe.status_for(second) is not None, 5.0), output
+    finally:
+        if process.poll() is None:
+            process.kill()
+        probe.node.destroy_node()
+        rclpy.shutdown(context=context)
+    assert process.returncode == 0, output
+    assert "Traceback" not in output and "ERROR" not in output and "stopped" in output, output
+    assert level_of(probe.status_for(second)) == 0, probe.status_for(second).message

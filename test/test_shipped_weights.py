@@ -85,3 +85,21 @@ def test_shipped_outdoor_weights_match_hilti_keyframes_better_than_chance(figure
 def test_shipped_outdoor_weights_register_hilti_keyframes(figures, name):
     got = figures(name)
     assert got.rotation_error_deg <= HILTI_SUCCESS[0] and got.translation_error_m <= HILTI_SUCCESS[1]
+
+
+@pytest.mark.parametrize("name", ["indoor", "outdoor"])
+def test_the_shipped_metadata_names_its_data_without_build_machine_paths(name):
+    import json
+
+    from dbenet_core.checkpoints import WEIGHTS_DIR
+
+    def strings(value):
+        if isinstance(value, dict):
+            return [text for item in value.values() for text in strings(item)]
+        if isinstance(value, list):
+            return [text for item in value for text in strings(item)]
+        return [value] if isinstance(value, str) else []
+
+    provenance = json.loads((WEIGHTS_DIR / f"{name}.json").read_text())["provenance"]
+    paths = [text for text in strings(provenance) if text.startswith(("/", "~")) or "\\" in text]
+    assert not paths, f"{name}.json records paths of the machine that built it: {paths}"

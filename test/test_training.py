@@ -287,6 +287,7 @@ def test_two_stage_recipe_ships_fp16_dbenet_weights_carrying_the_stage1_sfcn(tmp
     import json
 
     from dbenet_core.checkpoints import load_model
+    from dbenet_core.training.provenance import fingerprint
     from dbenet_core.training.recipes import RecipeConfig, run_two_stage
 
     training = _train_config(tmp_path, steps=1, crop_voxels=150, checkpoint_every=1)
@@ -295,6 +296,10 @@ def test_two_stage_recipe_ships_fp16_dbenet_weights_carrying_the_stage1_sfcn(tmp
     result = run_two_stage(recipe)
     weights, metadata = result.shipped
     assert json.loads(metadata.read_text())["dtype"] == "float16"
+    text = metadata.read_text()
+    assert str(tmp_path) not in text and "/tmp" not in text, "the shipped JSON names data by hash, not by path"
+    data = json.loads(text)["provenance"]["training"]["root"]
+    assert data == fingerprint(training.root) and data["files"] > 0 and len(data["sha256"]) == 64
     shipped = load_model(weights)
     assert shipped.config.variant == "dbenet"
     stage1 = result.stage1.model.state_dict()

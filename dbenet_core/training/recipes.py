@@ -30,6 +30,7 @@ import torch
 
 from dbenet_core.checkpoints import load_model, save_checkpoint
 from dbenet_core.sparse import SparseConv3d
+from dbenet_core.training.provenance import config_provenance
 from dbenet_core.training.trainer import STATE_FILE, TrainConfig, TrainResult, train
 
 DATASET_OF_PRESET = {"indoor": "threedmatch", "outdoor": "kitti"}
@@ -97,7 +98,7 @@ def run_two_stage(recipe: RecipeConfig) -> RecipeResult:
     wall = time.perf_counter() - began
     shipped = None
     if recipe.ship is not None:
-        provenance = {"recipe": "two-stage (DESIGN 2.5)", "training": recipe.training.to_dict(),
+        provenance = {"recipe": "two-stage (DESIGN 2.5)", "training": config_provenance(recipe.training),
                       "stage1_steps": stage1.step, "stage2_steps": stage2.step, "freeze_stage2": TRANSFER_FREEZE,
                       "import_report": stage2.import_report, "wall_seconds": wall,
                       "stage1_validation": stage1.validation, "stage2_validation": stage2.validation}

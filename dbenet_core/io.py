@@ -210,7 +210,8 @@ def _read_ply(path: Path) -> np.ndarray:
             f"{path}: cut short: its header gives {count} points ({count * dtype.itemsize} bytes), "
             f"the file holds {available} bytes of them ({available // dtype.itemsize} whole points)")
     vertices = np.fromfile(path, dtype=dtype, count=count, offset=header_size)
-    return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float32)
+    with np.errstate(over="ignore"):  # a value beyond float32 becomes inf, refused later as non-finite
+        return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float32)
 
 
 def _ascii_ply_points(path: Path, header_size: int, count: int, width: int, columns: list[int]) -> np.ndarray:
@@ -227,7 +228,8 @@ def _ascii_ply_points(path: Path, header_size: int, count: int, width: int, colu
             points[index] = [float(row[column]) for column in columns]
         except ValueError as error:
             raise PointCloudIOError(f"{path}: point {index} is not {width} numbers ({error})") from None
-    return points.astype(np.float32)
+    with np.errstate(over="ignore"):
+        return points.astype(np.float32)
 
 
 def _pcd_points(path: Path) -> int | None:

@@ -51,7 +51,6 @@ from tqdm import tqdm
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError, report_input_error
 from dbenet_core.features import set_torch_threads
-from dbenet_core.registration import RegistrationError
 from dbenet_ros.ground_truth import ground_truth_from_bag, ground_truth_from_file
 from dbenet_ros.outputs import DIAGNOSTICS, OutputOptions
 from dbenet_ros.params import DEFAULT_PRESET, NodeParameters, node_parameters

@@ -103,8 +103,7 @@ def _open_reader(path: Path | str, report: ReadReport) -> Iterator[AnyReader | R
         reader = AnyReader([path], default_typestore=jazzy_typestore())
         reader.open()
     except _READ_ERRORS as err:
-        yield _recovery_reader(path, report, f"rosbags cannot open it ({type(err).__name__}: {err})")
-        return
+        reader = _recovery_reader(path, report, f"rosbags cannot open it ({type(err).__name__}: {err})")
     try:
         yield reader
     finally:
@@ -142,7 +141,10 @@ def _messages(
     recovery = _recovery_reader(Path(path), report, why)
     topics = {connection.topic for connection in connections}
     rest = [connection for connection in recovery.connections if connection.topic in topics]
-    yield from islice(recovery.messages(rest), yielded, None)
+    try:
+        yield from islice(recovery.messages(rest), yielded, None)
+    finally:
+        recovery.close()
 
 
 def _deserialize(reader: AnyReader | RecoveryReader, rawdata: bytes, msgtype: str) -> Any:

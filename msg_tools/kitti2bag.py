@@ -10,6 +10,12 @@ Topics (all stamps = sequence start time + times.txt, header stamp = bag time):
   ``inv(Tr) @ P_i @ Tr`` with ``Tr`` = calib "Tr" (velodyne -> cam0), so ``world`` is the
   velodyne frame of the first scan;
 - ``/tf_static`` velo_link -> cam0 (inv(Tr)), offered transient-local, once at the first stamp.
+
+The bag is written as ``.NAME.partial`` beside OUTPUT_BAG and renamed at the end: a scan that
+cannot be read (a .bin whose size is not a whole number of points) stops the conversion with exit
+status 2 and leaves nothing behind. A 0-byte .bin (a scan the logger never wrote) is skipped, with
+its pose, a warning and a count in the summary line. A .bin cut at a whole point cannot be told
+from a shorter scan.
 """
 
 from __future__ import annotations

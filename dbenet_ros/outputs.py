@@ -152,14 +152,16 @@ class OutputBuilder:
         return {**messages, **self._clouds(result, source_points, target_frame, target_stamp_ns)}
 
     def _clouds(self, result: RegistrationResult, source_points: np.ndarray, target_frame: str,
-                target_stamp_ns: int) -> dict[str, Any]:
-        """The optional markers and aligned cloud of a registration (target frame and stamp)."""
-        T, options, flavour = result.transformation, self.options, self.flavour
+                target_stamp_ns: int, T_frame_target: np.ndarray | None = None) -> dict[str, Any]:
+        """The optional markers and aligned cloud of a registration, in ``target_frame`` (the
+        registration's target frame, or a frame ``T_frame_target`` maps it into) with its stamp."""
+        into = np.eye(4) if T_frame_target is None else T_frame_target
+        T, options, flavour = into @ result.transformation, self.options, self.flavour
         messages: dict[str, Any] = {}
         if options.markers:
             source_matched, target_matched = result.matched_points()
             messages[CORRESPONDENCES] = correspondence_markers(
-                transform_points(source_matched, T), target_matched, result.inlier_mask,
+                transform_points(source_matched, T), transform_points(target_matched, into), result.inlier_mask,
                 stamp_ns=target_stamp_ns, frame_id=target_frame, max_markers=options.max_markers, flavour=flavour)
         if options.aligned:
             messages[ALIGNED_POINTS] = encode_pointcloud2(
@@ -186,8 +188,10 @@ class OutputBuilder:
                 self.pose_covariance, step.pose @ invert_transform(step.motion), step.covariance)
             messages[POSE] = pose_with_covariance_stamped(
                 step.motion, step.covariance, stamp_ns=stamp_ns, frame_id=frame_id, flavour=self.flavour)
-            if step.result is not None and step.estimator == "learned":
-                messages.update(self._clouds(step.result, points, frame_id, stamp_ns if previous is None else previous))
+            if step.result is not None and step.estimator == "learned":  # its target: the previous scan or a keyframe
+                T_previous_target = step.motion @ invert_transform(step.result.transformation)
+                messages.update(self._clouds(step.result, points, frame_id, stamp_ns if previous is None else previous,
+                                             T_previous_target))
             if previous is not None and stamp_ns > previous:
                 twist, twist_covariance = twist_of(
                     T_base_sensor @ step.motion @ T_sensor_base,

@@ -160,6 +160,9 @@ def test_sequential_mode_follows_a_synthetic_drive_with_sim_time(context, drive)
     assert set(stamp_ns_of(array.markers[0].header) for array in markers) <= set(stamps[:-1]), \
         "markers (of the learned registrations) lie in the reference (previous) scan's frame and carry its stamp"
     assert any(len(m.points) > 0 for array in markers for m in array.markers)
+    ends = np.array([[point.x, point.y, point.z] for array in markers for point in array.markers[0].points])
+    lengths = np.linalg.norm(ends[0::2] - ends[1::2], axis=1)
+    assert len(lengths) and lengths.max() <= FAST["voxel_size"] * 1.01, "inlier lines join matched points in one frame"
 
 
 def test_pair_mode_returns_the_known_transform_in_the_target_frame(context, drive) -> None:

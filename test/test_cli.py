@@ -16,14 +16,17 @@ from dbenet_core.io import read_points, read_transform
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 
-# (source, target, ground truth T_target_source, preset, max rotation error deg, max translation error m)
+# (source, target, ground truth T_target_source, preset, max rotation error deg, max translation error m).
+# The limits are 2-3x what FPFH reaches (2026-12-17, `dbenet register --descriptor fpfh --preset P`):
+# geotransformer_demo 1.11 deg / 3.4 cm, redkitchen 1.04 deg / 1.8 cm, KITTI 0.033 deg / 4.3 mm
+# against the ICP reference.
 REAL_PAIRS = {
     "geotransformer_demo": ("3dmatch/geotransformer_demo/src.npy", "3dmatch/geotransformer_demo/ref.npy",
-                            "3dmatch/geotransformer_demo/gt.npy", "indoor", 15.0, 0.3),
+                            "3dmatch/geotransformer_demo/gt.npy", "indoor", 3.0, 0.08),
     "redkitchen_5_to_0": ("3dmatch/redkitchen_0_5/cloud_bin_5.npy", "3dmatch/redkitchen_0_5/cloud_bin_0.npy",
-                          "3dmatch/redkitchen_0_5/gt_T_5_to_0.txt", "indoor", 15.0, 0.3),
+                          "3dmatch/redkitchen_0_5/gt_T_5_to_0.txt", "indoor", 3.0, 0.05),
     "kitti_1_to_0": ("kitti/seq00_000000_000001/000001.bin", "kitti/seq00_000000_000001/000000.bin",
-                     "kitti/seq00_000000_000001/T_velo1_to_velo0_icp.txt", "outdoor", 1.0, 0.3),
+                     "kitti/seq00_000000_000001/T_velo1_to_velo0_icp.txt", "outdoor", 0.1, 0.012),
 }
 
 

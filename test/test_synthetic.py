@@ -1,4 +1,5 @@
-"""Synthetic scenes and sensors (dbenet_core.synthetic): exact ground truth, determinism, layouts.
+"""Synthetic scenes and sensors (dbenet_core.synthetic): exact ground truth, determinism, layouts,
+the real sensors' beam layouts, Kinect noise, TSDF fragments, sites, rooms, parallel sets.
 
 Sizes are small (coarse LiDAR columns, strided depth pixels, few frames) so the module runs in seconds.
 """
@@ -31,8 +32,16 @@ from dbenet_core.synthetic import (
     write_threedmatch_train,
 )
 from dbenet_core.synthetic import cli
-from dbenet_core.synthetic.fragments import voxel_average
+from dbenet_core.synthetic.fragments import camera_path, voxel_average
+from dbenet_core.synthetic.kinect import KinectNoise, kinect_depth, render_depth
+from dbenet_core.synthetic.lidar_models import lidar_model
+from dbenet_core.synthetic.meshes import MeshBuilder, box, pose
+from dbenet_core.synthetic.parallel import synthesize_indoor, synthesize_lidar
+from dbenet_core.synthetic.room import ROOM_SIZES, room_scene
 from dbenet_core.synthetic.sensors import Raycaster
+from dbenet_core.synthetic.site import resample_path, site_cells
+from dbenet_core.synthetic.tsdf import THREEDMATCH_VOLUME, TsdfOptions, tsdf_fragment
+from dbenet_core.synthetic.walk import generate_site_walk
 from dbenet_core.synthetic.writers import information_matrix
 
 DRIVE_OPTIONS = {"azimuth_resolution_deg": 0.72}  # 500 columns x 64 beams
@@ -115,10 +124,12 @@ def test_fragments_overlay_the_room_mesh_within_the_depth_noise(room) -> None:
 
 def test_depth_noise_grows_with_range(room) -> None:
     camera = DepthCamera(stride=4, dropout=0.0)
-    points, colors = camera.capture(Raycaster(room.mesh), room.fragments[0].pose, np.random.default_rng(0))
+    raycaster = Raycaster(room.mesh)
+    frames = [(camera.capture(raycaster, f.pose, np.random.default_rng(0)), f.pose) for f in room.fragments]
+    (points, colors), T = max(frames, key=lambda frame: min(np.sum(frame[0][0][:, 2] < 1.8), np.sum(frame[0][0][:, 2] > 2.6)))
     assert len(points) == len(colors) > 0.5 * 160 * 120
-    distances = world_distances(room.mesh, points, room.fragments[0].pose)
-    near, far = distances[points[:, 2] < 1.5], distances[points[:, 2] > 3.0]
+    distances = world_distances(room.mesh, points, T)
+    near, far = distances[points[:, 2] < 1.8], distances[points[:, 2] > 2.6]
     assert len(near) > 100 and len(far) > 100
     assert np.median(far) > 2 * np.median(near)
     assert points[:, 2].min() >= camera.min_depth - 0.05 and points[:, 2].max() <= camera.max_depth + 0.15
@@ -225,18 +236,143 @@ def run_cli(argv: list[str]) -> int:
     return cli.main(parser.parse_args(argv))
 
 
-def test_cli_writes_a_kitti_sequence_and_reports_bad_input(tmp_path, capsys) -> None:
+def test_cli_writes_a_kitti_sequence_resumes_and_reports_bad_input(drive, tmp_path, capsys) -> None:
     preview = tmp_path / "scan.png"
-    status = run_cli(["outdoor", "--out", str(tmp_path), "--scans", "2", "--azimuth-resolution", "1.0",
-                      "--preview", str(preview)])
-    assert status == 0
+    outdoor = ["outdoor", "--out", str(tmp_path), "--scans", "2", "--azimuth-resolution", "1.0", "--preview", str(preview)]
+    assert run_cli(outdoor) == 0
     assert len(KittiSequence.load(tmp_path, "00")) == 2
     assert preview.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    written = (tmp_path / "sequences/00/velodyne/000001.bin").stat().st_mtime_ns
+    assert run_cli(outdoor) == 0  # the same command again: the finished sequence is kept, not rewritten
+    assert (tmp_path / "sequences/00/velodyne/000001.bin").stat().st_mtime_ns == written
     assert run_cli(["outdoor", "--out", str(tmp_path), "--scans", "2"]) == 2
+    assert "other settings" in capsys.readouterr().err
+    write_kitti_sequence(drive, tmp_path / "other", "00")
+    assert run_cli(["outdoor", "--out", str(tmp_path / "other"), "--scans", "2"]) == 2
     assert "already holds scans" in capsys.readouterr().err
     indoor = tmp_path / "indoor"
-    assert run_cli(["indoor", "--out", str(indoor), "--fragments", "3", "--frames", "2", "--stride", "8"]) == 0
+    assert run_cli(["indoor", "--out", str(indoor), "--fragments", "3", "--frames", "2", "--stride", "8",
+                    "--fusion", "voxel"]) == 0
     assert len(list(indoor.glob("synth-s0-room00@seq-01_*.npz"))) == 3
     assert threedmatch_records(indoor, 0.30)
     assert run_cli(["indoor", "--out", str(indoor), "--fragments", "0"]) == 2
     assert "fragments must be an integer >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, beams, top, bottom, step", [
+    ("hdl64", 64, 2.0, -24.83, None), ("hdl32", 32, 10.67, -30.67, 1.333), ("vlp16", 16, 15.0, -15.0, 2.0),
+    ("vlp32", 32, 15.0, -25.0, None), ("os0-64", 64, 45.5, -44.7, 90.2 / 63)])
+def test_lidar_models_scan_with_their_real_beam_layouts_and_ranges(name, beams, top, bottom, step) -> None:
+    lidar = lidar_model(name, azimuth_resolution_deg=3.0)
+    elevations = lidar.elevations()
+    assert lidar.num_beams == len(elevations) == beams
+    assert elevations.max() == pytest.approx(top, abs=0.01) and elevations.min() == pytest.approx(bottom, abs=0.01)
+    if step is not None:
+        np.testing.assert_allclose(np.diff(elevations), -step, atol=0.002)
+    if name == "hdl64":  # two blocks of 32 lasers: the upper 1/3 deg apart, the lower about 1/2 deg
+        np.testing.assert_allclose(np.diff(elevations[:32]), -1 / 3, atol=0.002)
+        np.testing.assert_allclose(np.diff(elevations[32:]), -0.516, atol=0.002)
+    rng = np.random.default_rng(0)
+    for half_size in (20.0, 1.4):  # the sensor in the middle of a closed box: far and too-near walls
+        builder = MeshBuilder()
+        builder.add(box(2 * half_size, 2 * half_size, 2 * half_size), np.eye(4), 0.5, (0.5, 0.5, 0.5))
+        scan = lidar.scan(Raycaster(builder.build()), np.eye(4), rng)
+        ranges = np.linalg.norm(scan[:, :3], axis=1)
+        assert ranges.min() >= lidar.min_range - 4 * lidar.range_noise
+        assert ranges.max() <= lidar.max_range + 4 * lidar.range_noise
+        if half_size > 10.0:  # every return lies on one of the beams, and every beam returns
+            measured = np.degrees(np.arcsin(scan[:, 2] / ranges))
+            nearest = np.abs(measured[:, None] - elevations[None, :])
+            assert nearest.min(axis=1).max() < 0.01
+            assert len(np.unique(nearest.argmin(axis=1))) == beams
+            assert 0.3 < len(scan) / (beams * 120) < 1.0  # dropouts and range loss (20-35 m here)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != "synth.json"}
+
+
+def test_parallel_sets_are_deterministic_whatever_the_worker_count(tmp_path) -> None:
+    lidar = {"sequences": 2, "scans": 2, "site": "mixed", "sensor": "mixed", "azimuth_resolution_deg": 4.0}
+    indoor = {"scenes": 2, "fragments": 2, "fusion": "tsdf", "frames_per_fragment": 3, "stride": 8}
+    for name, synthesize, options in (("lidar", synthesize_lidar, lidar), ("indoor", synthesize_indoor, indoor)):
+        one = synthesize(tmp_path / f"{name}1", seed=3, workers=1, **options)
+        two = synthesize(tmp_path / f"{name}2", seed=3, workers=2, **options)
+        assert [s.name for s in one] == [s.name for s in two] and len(one) == 2
+        assert _files(tmp_path / f"{name}1") == _files(tmp_path / f"{name}2") != {}
+        again = synthesize(tmp_path / f"{name}2", seed=3, workers=1, **options)
+        assert [s.seconds for s in again] == [0.0, 0.0]  # finished items are kept
+    other = synthesize_lidar(tmp_path / "other", seed=4, workers=1, **lidar)
+    assert _files(tmp_path / "other") != _files(tmp_path / "lidar1") and other[0].settings["seed"] == 4
+
+
+def test_tsdf_fragments_are_closed_surfaces_at_the_voxel_spacing() -> None:
+    rng = np.random.default_rng(3)
+    mesh, room = room_scene(rng)
+    camera = DepthCamera(stride=4)
+    poses = camera_path(room, 6, np.radians(1.0), rng, shake=0.003)
+    options = TsdfOptions()
+    points, colors = tsdf_fragment(camera, KinectNoise(), Raycaster(mesh), poses, options, rng)
+    assert len(points) > 5000 and colors.min() >= 0.0 and colors.max() <= 1.0
+    low, high = np.array(THREEDMATCH_VOLUME).T
+    assert np.all((points >= low) & (points <= high))
+    distances = world_distances(mesh, points, poses[0])
+    assert np.median(distances) < 0.01 and np.percentile(distances, 95) < 0.03
+    spacing = cKDTree(points).query(points, k=2)[0][:, 1]
+    # zero crossings of the TSDF along the grid axes: every point has a neighbour within one voxel
+    assert 0.2 * options.voxel_length < np.median(spacing) < 0.8 * options.voxel_length
+    assert np.percentile(spacing, 99) < 1.1 * options.voxel_length
+    cells = np.floor(voxel_average(points, 0.025)[0] / 0.025).astype(np.int64)
+    occupied = {tuple(cell) for cell in cells}
+    offsets = [np.array(o) for o in np.ndindex(3, 3, 3) if o != (1, 1, 1)]
+    neighbours = np.array([sum(tuple(cell + o - 1) in occupied for o in offsets) for cell in cells])
+    assert np.mean(neighbours >= 3) > 0.95  # surfaces, not scattered points
+
+
+def test_kinect_depth_is_quantised_in_disparity_and_shadowed_left_of_edges() -> None:
+    builder = MeshBuilder()
+    builder.add(box(8.0, 8.0, 0.02), pose(0.0, (0.0, 0.0, 2.5)), 0.5, (0.7, 0.7, 0.7))  # a wall 2.5 m ahead
+    builder.add(box(0.4, 0.4, 0.4), pose(0.0, (0.0, 0.0, 1.2)), 0.5, (0.7, 0.7, 0.7))  # a box, front face at 1.0 m
+    camera, noise = DepthCamera(stride=2), KinectNoise(blob_fraction=0.0, pixel_dropout=0.0)
+    render = render_depth(camera, Raycaster(builder.build()), np.eye(4))
+    depth = kinect_depth(render, camera, noise, np.random.default_rng(0))
+    fb = camera.fx * noise.baseline
+    wall = depth[(render.depth > 2.4) & (depth > 0)]
+    steps = fb / wall / noise.disparity_step
+    np.testing.assert_allclose(steps, np.rint(steps), atol=1e-3)
+    assert 0.0 < np.std(wall) < 0.03 and abs(np.median(wall) - 2.49) < 0.02
+    row = depth.shape[0] // 2
+    box_columns = np.flatnonzero(render.depth[row] < 1.5)
+    shadow_px = int(fb * (1 / 1.0 - 1 / 2.49) / camera.stride)  # 11 columns of the 320-column image
+    left = depth[row - 5:row + 5, box_columns[0] - shadow_px + 1:box_columns[0] - 1]
+    right = depth[row - 5:row + 5, box_columns[-1] + 3:box_columns[-1] + shadow_px]
+    assert np.mean(left == 0) > 0.9 and np.mean(right == 0) < 0.1
+
+
+def test_site_walks_are_handheld_paths_through_closed_sites() -> None:
+    walk = generate_site_walk(4, seed=2, azimuth_resolution_deg=2.0)
+    steps = np.linalg.norm(np.diff(walk.poses[:, :2, 3], axis=0), axis=1)
+    np.testing.assert_allclose(steps, 1.25, atol=0.15)
+    assert np.all((walk.poses[:, 2, 3] > 1.3) & (walk.poses[:, 2, 3] < 1.9))
+    tilt = np.degrees(np.arccos(walk.poses[:, 2, 2]))
+    assert np.all(tilt < 20.0)
+    for scan, T in zip(walk.scans, walk.poses):
+        assert np.median(world_distances(walk.mesh, scan, T)) < 0.02
+    for seed in range(8):
+        cells, waypoints = site_cells(np.random.default_rng(seed), 80.0)
+        assert not any(a.overlaps(b, margin=0.0) for i, a in enumerate(cells) for b in cells[i + 1:])
+        path = resample_path(waypoints, 0.5)
+        inside = [any(np.all(p >= c.low) and np.all(p <= c.high) for c in cells) for p in path]
+        assert all(inside) and {c.kind for c in cells} == {"hall", "corridor"}
+
+
+@pytest.mark.parametrize("kind", sorted(ROOM_SIZES))
+def test_rooms_have_real_proportions_and_furniture_off_the_camera_disk(kind) -> None:
+    for seed in range(3):
+        mesh, room = room_scene(np.random.default_rng(seed), kind)
+        (x_range, y_range, h_range) = ROOM_SIZES[kind]
+        assert x_range[0] <= room.size_x <= x_range[1] and y_range[0] <= room.size_y <= y_range[1]
+        assert h_range[0] <= room.height <= h_range[1]
+        assert len(mesh.triangles) > 2000 and len(room.occupied) >= 3
+        assert all(f.distance_to(room.free_centre) >= room.free_radius for f in room.occupied)
+        assert not any(a.intersects(b) for i, a in enumerate(room.occupied) for b in room.occupied[i + 1:])

@@ -1,9 +1,12 @@
-"""``dbenet synth indoor|outdoor``: generate synthetic data sets on disk.
+"""``dbenet synth indoor|outdoor``: generate synthetic data sets on disk, in parallel processes.
 
-    dbenet synth outdoor --out DIR --scans 100 --seed 0 [--sequence 00]
-    dbenet synth indoor --out DIR --scenes 2 --fragments 8 --seed 0 [--layout train|test]
+    dbenet synth outdoor --out DIR --sequences 100 --scans 100 --workers 2 [--site street|industrial|mixed]
+        [--sensor hdl64|hdl32|vlp32|vlp16|os0-64|mixed] [--seed 0] [--first-sequence 0]
+    dbenet synth indoor --out DIR --scenes 300 --fragments 8 --workers 2 [--layout train|test] [--seed 0]
 
-Also runnable as ``python -m dbenet_core.synthetic.cli``. Exit status 0 on success, 2 on bad input.
+Item k (room k, sequence k) depends only on (seed, k), whatever ``--workers``; finished items are
+skipped on a re-run. Also runnable as ``python -m dbenet_core.synthetic.cli``. Exit status 0 on
+success, 2 on bad input.
 """
 
 from __future__ import annotations
@@ -17,61 +20,62 @@ from typing import Sequence
 from dbenet_core.errors import InputError, report_input_error
 
 EXIT_OK = 0
+SENSORS = ("hdl64", "hdl32", "vlp32", "vlp16", "os0-64", "mixed")  # lidar_models.LIDAR_MODELS + "mixed"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``indoor`` and ``outdoor`` sub-commands and their options to ``parser``."""
     kinds = parser.add_subparsers(dest="kind", required=True)
-    outdoor = kinds.add_parser("outdoor", help="street drive with a 64-beam LiDAR, KITTI odometry layout")
+    outdoor = kinds.add_parser("outdoor", help="LiDAR sequences (streets, industrial sites), KITTI odometry layout")
     indoor = kinds.add_parser("indoor", help="depth-camera fragments of furnished rooms, 3DMatch layouts")
     for sub in (outdoor, indoor):
-        sub.add_argument("--out", type=Path, required=True, help="output root folder")
+        sub.add_argument("--out", type=Path, required=True, help="output root folder (outside the repository)")
         sub.add_argument("--seed", type=int, default=0, help="random seed (same seed, same data)")
+        sub.add_argument("--workers", type=int, default=1, help="parallel processes")
         sub.add_argument("--preview", type=Path, help="also write a top-view PNG of the first scan / fragment")
-    outdoor.add_argument("--scans", type=int, default=100, help="number of scans (10 Hz)")
-    outdoor.add_argument("--sequence", default="00", help="KITTI sequence name")
-    outdoor.add_argument("--speed", type=float, default=10.0, help="mean vehicle speed (m/s)")
-    outdoor.add_argument("--azimuth-resolution", type=float, default=0.18, help="LiDAR column spacing (degrees)")
-    outdoor.add_argument("--max-range", type=float, default=100.0, help="LiDAR maximum range (m)")
+    outdoor.add_argument("--sequences", type=int, default=1, help="number of sequences")
+    outdoor.add_argument("--scans", type=int, default=100, help="scans per sequence (10 Hz streets, 1 Hz walks)")
+    outdoor.add_argument("--first-sequence", type=int, default=0, help="number of the first sequence's folder")
+    outdoor.add_argument("--site", choices=("street", "industrial", "mixed"), default="street",
+                         help="streets (driven) or indoor / industrial sites (walked, handheld)")
+    outdoor.add_argument("--sensor", choices=SENSORS, default="hdl64", help="LiDAR model (beam layout, range, noise)")
+    outdoor.add_argument("--azimuth-resolution", type=float, help="override the LiDAR's column spacing (degrees)")
+    outdoor.add_argument("--max-range", type=float, help="override the LiDAR's maximum range (m)")
     indoor.add_argument("--scenes", type=int, default=1, help="number of rooms")
     indoor.add_argument("--fragments", type=int, default=8, help="fragments per room")
     indoor.add_argument("--layout", choices=("train", "test"), default="train",
                         help="train: FCGF npz + pair lists; test: ply fragments + 3DMatch and 3DLoMatch gt.log/gt.info")
-    indoor.add_argument("--frames", type=int, default=10, help="depth frames fused per fragment")
+    indoor.add_argument("--fusion", choices=("tsdf", "voxel"), default="tsdf",
+                        help="tsdf: Kinect-like frames fused by TSDF (3DMatch); voxel: Gaussian noise, voxel average (fast)")
+    indoor.add_argument("--frames", type=int, default=50, help="depth frames fused per fragment")
     indoor.add_argument("--stride", type=int, default=2, help="keep every stride-th pixel of the 640 x 480 camera")
-    indoor.add_argument("--voxel-size", type=float, default=0.01, help="fusion voxel of the fragments (m)")
+    indoor.add_argument("--voxel-size", type=float, default=0.01, help="output voxel of the fragments (m)")
 
 
 def _outdoor(args: argparse.Namespace) -> str:
-    from dbenet_core.synthetic import generate_drive, write_kitti_sequence
-    from dbenet_core.synthetic.preview import save_scan_preview
-    from dbenet_core.synthetic.writers import check_kitti_destination
+    from dbenet_core.synthetic.parallel import synthesize_lidar
 
-    check_kitti_destination(args.out, args.sequence)
-    drive = generate_drive(args.scans, seed=args.seed, progress=True, speed=args.speed,
-                           azimuth_resolution_deg=args.azimuth_resolution, max_range=args.max_range)
-    sequence = write_kitti_sequence(drive, args.out, args.sequence)
-    if args.preview:
-        save_scan_preview(drive.scans[0], args.preview)
-    points = sum(len(scan) for scan in drive.scans)
-    return f"wrote {len(sequence)} scans ({points / len(sequence):.0f} points each) to {sequence.sequence_dir}"
+    overrides = {key: value for key, value in (("azimuth_resolution_deg", args.azimuth_resolution),
+                                               ("max_range", args.max_range)) if value is not None}
+    summaries = synthesize_lidar(args.out, args.sequences, seed=args.seed, workers=args.workers, scans=args.scans,
+                                 site=args.site, sensor=args.sensor, first_sequence=args.first_sequence,
+                                 preview=args.preview, progress=True, **overrides)
+    points = sum(s.mean_points for s in summaries) / len(summaries)
+    kinds = sorted({f"{s.settings['site']}/{s.settings['sensor']}" for s in summaries})
+    return f"wrote {len(summaries)} sequences ({', '.join(kinds)}; {points:.0f} points per scan) to {args.out}"
 
 
 def _indoor(args: argparse.Namespace) -> str:
-    from dbenet_core.synthetic import generate_indoor_fragments, write_threedmatch_test, write_threedmatch_train
-    from dbenet_core.synthetic.preview import save_fragment_preview
+    from dbenet_core.synthetic.parallel import synthesize_indoor
 
-    fragments = generate_indoor_fragments(args.scenes, args.fragments, seed=args.seed, progress=True,
-                                          frames_per_fragment=args.frames, stride=args.stride,
-                                          voxel_size=args.voxel_size)
-    if args.layout == "train":
-        counts = f"{len(write_threedmatch_train(fragments, args.out))} pairs with overlap >= 0.10"
-    else:
-        counts = ", ".join(f"{benchmark}: {len(write_threedmatch_test(fragments, args.out, benchmark))} pairs"
-                           for benchmark in ("3DMatch", "3DLoMatch"))
-    if args.preview:
-        save_fragment_preview(fragments[0], args.preview)
-    return f"wrote {len(fragments)} fragments ({args.layout} layout, {counts}) to {args.out}"
+    summaries = synthesize_indoor(args.out, args.scenes, seed=args.seed, workers=args.workers, fragments=args.fragments,
+                                  layout=args.layout, preview=args.preview, progress=True, fusion=args.fusion,
+                                  frames_per_fragment=args.frames, stride=args.stride, voxel_size=args.voxel_size)
+    pairs = sum(s.pairs for s in summaries)
+    points = sum(s.mean_points for s in summaries) / len(summaries)
+    listed = "pairs with overlap >= 0.10" if args.layout == "train" else "3DMatch + 3DLoMatch pairs"
+    return (f"wrote {len(summaries)} rooms x {args.fragments} fragments ({points:.0f} points each; {args.layout} "
+            f"layout, {pairs} {listed}) to {args.out}")
 
 
 def main(args: argparse.Namespace) -> int:

@@ -32,8 +32,10 @@ class Drive:
 @dataclass
 class DriveOptions:
     """Trajectory of a drive: mean ``speed`` (m/s), scan ``rate_hz``, sensor height over the road,
-    lateral ``lane_offset`` from the road centre (m, negative = right), road ``max_curvature`` (1/m)
-    and the street ``margin`` (m) built before the first and after the last pose."""
+    lateral ``lane_offset`` from the road centre (m, negative = right), road ``max_curvature`` (1/m),
+    the street ``margin`` (m) built before the first and after the last pose, people on the sidewalks
+    and stopped vehicles in the lanes per 100 m of road, and the ``lidar`` (e.g.
+    ``lidar_models.lidar_model("vlp16")``)."""
 
     speed: float = 10.0
     rate_hz: float = 10.0
@@ -41,6 +43,8 @@ class DriveOptions:
     lane_offset: float = -1.75
     max_curvature: float = 1.0 / 80.0
     margin: float = 80.0
+    people_per_100m: float = 0.0
+    vehicles_per_100m: float = 0.0
     lidar: SpinningLidar = field(default_factory=SpinningLidar)
 
     def __post_init__(self) -> None:
@@ -72,22 +76,24 @@ def vehicle_poses(centreline: Centreline, ground: Ground, options: DriveOptions,
     return poses, times
 
 
-def generate_drive(num_scans: int = 100, seed: int = 0, progress: bool = False, **options) -> Drive:
+def generate_drive(num_scans: int = 100, seed: int = 0, progress: bool = False, stream: int = 0, **options) -> Drive:
     """A street drive of ``num_scans`` LiDAR scans at ``rate_hz`` along a random street.
 
     ``options`` are fields of :class:`DriveOptions` or of :class:`SpinningLidar` (e.g.
-    ``azimuth_resolution_deg=0.36``). Deterministic in ``seed``.
+    ``azimuth_resolution_deg=0.36``). Deterministic in (``seed``, ``stream``): drive k of a set is stream k.
     """
     num_scans = check_count("num_scans", num_scans)
     drive_fields, lidar_fields = split_options(options, DriveOptions, SpinningLidar)
     drive_options = DriveOptions(**drive_fields)
     lidar = SpinningLidar(**{**vars(drive_options.lidar), **lidar_fields})
-    scene_rng, path_rng, sensor_rng = seeded_generators(seed, 3)
+    scene_rng, path_rng, sensor_rng = seeded_generators(seed, 3, stream=stream)
     length = (num_scans - 1) * drive_options.speed * 1.1 / drive_options.rate_hz
     centreline = Centreline.random(-drive_options.margin, length + drive_options.margin, scene_rng,
                                    max_curvature=drive_options.max_curvature)
     ground = Ground.random(scene_rng)
-    layout = StreetLayout(road_half_width=scene_rng.uniform(5.5, 7.5), sidewalk_width=scene_rng.uniform(2.0, 4.0))
+    layout = StreetLayout(road_half_width=scene_rng.uniform(5.5, 7.5), sidewalk_width=scene_rng.uniform(2.0, 4.0),
+                          people_per_100m=drive_options.people_per_100m,
+                          vehicles_per_100m=drive_options.vehicles_per_100m)
     mesh = street_scene(centreline, ground, layout, scene_rng)
     poses, times = vehicle_poses(centreline, ground, drive_options, num_scans, path_rng)
     raycaster = Raycaster(mesh)

@@ -1,8 +1,10 @@
-"""3DMatch-like indoor fragments: a depth camera on a smooth path through a furnished room.
+"""3DMatch-like indoor fragments: a hand-held depth camera on a smooth path through a furnished room.
 
 Each fragment fuses ``frames_per_fragment`` consecutive depth frames in the camera frame of its first
-frame (the fragment frame, OpenCV axes) and averages them in voxels of ``voxel_size`` metres, as
-3DMatch fuses 50 frames into one fragment. ``Fragment.pose`` is T_world_fragment.
+frame (the fragment frame, OpenCV axes). ``fusion="tsdf"`` is 3DMatch's recipe (:mod:`tsdf`:
+Kinect-like frames, TSDF integration, surface points in the 3 m volume; :data:`THREEDMATCH_LIKE`
+sets 50 frames); ``fusion="voxel"`` averages Gaussian-noise frames in voxels (fast, for tests). Both
+end with an average in voxels of ``voxel_size`` metres. ``Fragment.pose`` is T_world_fragment.
 """
 
 from __future__ import annotations
@@ -15,10 +17,16 @@ from tqdm import tqdm
 
 from dbenet_core.geometry import invert_transform, transform_points
 from dbenet_core.synthetic.errors import SyntheticError
+from dbenet_core.synthetic.kinect import KinectNoise
 from dbenet_core.synthetic.meshes import SceneMesh
 from dbenet_core.synthetic.options import check_count, seeded_generators, split_options
 from dbenet_core.synthetic.room import Room, room_scene
 from dbenet_core.synthetic.sensors import DepthCamera, Raycaster, rotate
+from dbenet_core.synthetic.tsdf import TsdfOptions, tsdf_fragment
+
+FUSIONS = ("voxel", "tsdf")
+# 3DMatch's recipe: 50 Kinect-like frames per fragment fused by TSDF, 320 x 240 rays per frame.
+THREEDMATCH_LIKE = {"fusion": "tsdf", "frames_per_fragment": 50, "stride": 2, "yaw_per_fragment_deg": 40.0}
 
 
 @dataclass
@@ -44,17 +52,25 @@ class IndoorScene:
 
 @dataclass
 class IndoorOptions:
-    """Fragment making: frames fused per fragment, camera yaw swept per fragment (degrees), fusion
-    voxel (metres), and the camera ``camera`` model. Consecutive fragments overlap the more, the
-    smaller ``yaw_per_fragment_deg`` is relative to the camera's 62 degree field of view."""
+    """Fragment making: frames fused per fragment, camera yaw swept per fragment (degrees), output
+    voxel (metres), the ``fusion`` ("voxel" or "tsdf"), the ``camera`` model, the ``kinect`` noise
+    and the ``tsdf`` options (tsdf fusion only), and the hand-held ``shake`` (metres and degrees of
+    frame-to-frame jitter). Consecutive fragments overlap the more, the smaller
+    ``yaw_per_fragment_deg`` is relative to the camera's 62 degree field of view."""
 
     frames_per_fragment: int = 10
     yaw_per_fragment_deg: float = 45.0
     voxel_size: float = 0.01
+    fusion: str = "voxel"
+    shake: float = 0.003
     camera: DepthCamera = field(default_factory=lambda: DepthCamera(stride=2))
+    kinect: KinectNoise = field(default_factory=KinectNoise)
+    tsdf: TsdfOptions = field(default_factory=TsdfOptions)
 
     def __post_init__(self) -> None:
         check_count("frames_per_fragment", self.frames_per_fragment)
+        if self.fusion not in FUSIONS:
+            raise SyntheticError(f"fusion must be one of {list(FUSIONS)}, got {self.fusion!r}")
         if not self.voxel_size > 0.0:
             raise SyntheticError(f"voxel_size must be positive, got {self.voxel_size}")
 
@@ -90,22 +106,31 @@ def look_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return np.stack([c * right + s * down, -s * right + c * down, forward], axis=1)
 
 
-def camera_path(room: Room, num_frames: int, yaw_per_frame: float, rng: np.random.Generator) -> np.ndarray:
+def camera_path(room: Room, num_frames: int, yaw_per_frame: float, rng: np.random.Generator,
+                shake: float = 0.0) -> np.ndarray:
     """T_world_camera [num_frames, 4, 4]: a hand-held-like sweep around the room's free centre.
 
-    The camera circles within the free disk, turns steadily in yaw, and bobs in height and pitch.
+    The camera circles within the free disk, turns steadily in yaw, and bobs in height and pitch;
+    a hand's ``shake`` adds a smoothed random walk (``shake`` metres per frame, as many degrees x 100
+    in rotation, e.g. 3 mm and 0.3 deg).
     """
     index = np.arange(num_frames, dtype=np.float64)
     phases = rng.uniform(0.0, 2.0 * np.pi, size=5)
     yaw = rng.uniform(-np.pi, np.pi) + yaw_per_frame * index
     circle = 0.45 * room.free_radius * np.stack([np.cos(yaw * 0.7 + phases[0]), np.sin(yaw * 0.9 + phases[1])], axis=1)
     height = rng.uniform(1.25, 1.6) + 0.15 * np.sin(0.05 * index + phases[2])
-    pitch = np.radians(-28.0 + 12.0 * np.sin(0.04 * index + phases[3]))
+    pitch = np.radians(-18.0 + 12.0 * np.sin(0.04 * index + phases[3]))
     roll = np.radians(4.0 * np.sin(0.07 * index + phases[4]))
+    jitter = np.zeros((num_frames, 6))
+    if shake > 0.0:
+        kernel = np.ones(5) / 5.0
+        walk = np.cumsum(rng.normal(0.0, 1.0, (num_frames + 4, 6)), axis=0) * 0.3 + rng.normal(0.0, 1.0, (num_frames + 4, 6))
+        jitter = np.stack([np.convolve(walk[:, k], kernel, mode="valid") for k in range(6)], axis=1)[:num_frames]
+        jitter *= np.array([shake] * 3 + [np.radians(100.0 * shake)] * 3)
     poses = np.tile(np.eye(4), (num_frames, 1, 1))
     for i in range(num_frames):
-        poses[i, :3, :3] = look_rotation(yaw[i], pitch[i], roll[i])
-        poses[i, :3, 3] = (*(room.free_centre + circle[i]), height[i])
+        poses[i, :3, :3] = look_rotation(yaw[i] + jitter[i, 3], pitch[i] + jitter[i, 4], roll[i] + jitter[i, 5])
+        poses[i, :3, 3] = (*(room.free_centre + circle[i] + jitter[i, :2]), height[i] + jitter[i, 2])
     return poses
 
 
@@ -126,21 +151,29 @@ def fuse_frames(camera: DepthCamera, raycaster: Raycaster, poses: np.ndarray, vo
 def generate_indoor_scene(name: str, fragments: int, seed: int, stream: int = 0, progress: bool = False,
                           **options) -> IndoorScene:
     """One furnished room and ``fragments`` fragments along one camera path; deterministic in
-    (``seed``, ``stream``). ``options``: fields of :class:`IndoorOptions` or :class:`DepthCamera`."""
+    (``seed``, ``stream``). ``options``: fields of :class:`IndoorOptions`, :class:`DepthCamera`,
+    :class:`KinectNoise` or :class:`TsdfOptions` (e.g. ``**THREEDMATCH_LIKE``)."""
     fragments = check_count("fragments", fragments)
-    indoor_fields, camera_fields = split_options(options, IndoorOptions, DepthCamera)
+    indoor_fields, camera_fields, kinect_fields, tsdf_fields = split_options(
+        options, IndoorOptions, DepthCamera, KinectNoise, TsdfOptions)
     indoor = IndoorOptions(**indoor_fields)
     camera = DepthCamera(**{**vars(indoor.camera), **camera_fields})
+    kinect = KinectNoise(**{**vars(indoor.kinect), **kinect_fields})
+    tsdf = TsdfOptions(**{**vars(indoor.tsdf), **tsdf_fields})
     scene_rng, path_rng, sensor_rng = seeded_generators(seed, 3, stream=stream)
     mesh, room = room_scene(scene_rng)
     frames = indoor.frames_per_fragment
     yaw_per_frame = np.radians(indoor.yaw_per_fragment_deg) / frames
-    poses = camera_path(room, fragments * frames, yaw_per_frame, path_rng)
+    poses = camera_path(room, fragments * frames, yaw_per_frame, path_rng, shake=indoor.shake)
     raycaster = Raycaster(mesh)
     result = []
     for index in tqdm(range(fragments), desc=name, unit="fragment", disable=not progress):
         fragment_poses = poses[index * frames:(index + 1) * frames]
-        points, colors = fuse_frames(camera, raycaster, fragment_poses, indoor.voxel_size, sensor_rng)
+        if indoor.fusion == "tsdf":
+            points, colors = tsdf_fragment(camera, kinect, raycaster, fragment_poses, tsdf, sensor_rng)
+            points, colors = voxel_average(points, indoor.voxel_size, colors)
+        else:
+            points, colors = fuse_frames(camera, raycaster, fragment_poses, indoor.voxel_size, sensor_rng)
         result.append(Fragment(points=points, pose=fragment_poses[0].copy(), scene=name, index=index, colors=colors))
     return IndoorScene(name=name, mesh=mesh, fragments=result)
 

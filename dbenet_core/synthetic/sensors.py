@@ -125,10 +125,13 @@ class DepthCamera:
 class SpinningLidar:
     """Spinning multi-beam LiDAR (HDL-64-like), Velodyne frame; ranges in metres.
 
-    ``num_beams`` beams spread evenly over the elevations ``elevation_max_deg`` .. ``elevation_min_deg``;
-    one column every ``azimuth_resolution_deg``. Range noise is Gaussian with ``range_noise`` metres.
-    A return is missing with probability ``dropout``, outside ``min_range`` .. ``max_range``, and at
-    grazing incidence beyond ``max_incidence_deg``. Intensity = reflectivity x cos(incidence) plus
+    ``num_beams`` beams spread evenly over the elevations ``elevation_max_deg`` .. ``elevation_min_deg``,
+    or, when ``elevations_deg`` is given, one beam per listed elevation (degrees, a real sensor's
+    table; see :mod:`dbenet_core.synthetic.lidar_models`); one column every ``azimuth_resolution_deg``.
+    Range noise is Gaussian with ``range_noise`` metres. A return is missing with probability
+    ``dropout``, more often with range (kept with probability exp(-``attenuation`` x range), range in
+    metres), outside ``min_range`` .. ``max_range``, and at grazing incidence beyond
+    ``max_incidence_deg``. Intensity = reflectivity x cos(incidence) plus
     ``intensity_noise``, clipped to [0, 1] and quantised to 0.01 like KITTI's reflectance.
     The scan is taken at one instant (no motion distortion).
     """
@@ -143,8 +146,13 @@ class SpinningLidar:
     dropout: float = 0.03
     max_incidence_deg: float = 86.0
     intensity_noise: float = 0.03
+    elevations_deg: tuple[float, ...] | None = None
+    attenuation: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.elevations_deg is not None:
+            self.elevations_deg = tuple(float(e) for e in self.elevations_deg)
+            self.num_beams = len(self.elevations_deg)
         if self.num_beams < 1:
             raise SyntheticError(f"num_beams must be >= 1, got {self.num_beams}")
         if not 0.0 < self.azimuth_resolution_deg <= 360.0:
@@ -152,13 +160,25 @@ class SpinningLidar:
         if not 0.0 <= self.min_range < self.max_range:
             raise SyntheticError(f"need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
 
+    def elevations(self) -> np.ndarray:
+        """Beam elevations (degrees above the sensor's xy plane) [num_beams], in ring order."""
+        if self.elevations_deg is not None:
+            return np.asarray(self.elevations_deg)
+        return np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.num_beams)
+
     def beam_directions(self) -> np.ndarray:
         """Unit ray directions [num_beams * columns, 3] in the sensor frame, beam-major (ring order)."""
-        elevation = np.radians(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.num_beams))
+        elevation = np.radians(self.elevations())
         columns = int(round(360.0 / self.azimuth_resolution_deg))
         azimuth = np.radians(np.arange(columns) * (360.0 / columns))
         el, az = np.meshgrid(elevation, azimuth, indexing="ij")
         return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
+
+    def range_loss(self, ranges: np.ndarray) -> np.ndarray:
+        """Probability [M] that a return at ``ranges`` (metres; inf where nothing was hit) is lost to attenuation."""
+        if self.attenuation == 0.0:
+            return np.zeros(len(ranges))
+        return 1.0 - np.exp(-self.attenuation * np.where(np.isfinite(ranges), ranges, 0.0))
 
     def scan(self, raycaster: Raycaster, T_world_sensor: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One noisy scan: [N, 4] float32 (x, y, z, intensity) in the sensor frame."""
@@ -168,7 +188,7 @@ class SpinningLidar:
         valid = (
             (hits.t >= self.min_range) & (hits.t <= self.max_range)
             & (hits.cos_incidence >= np.cos(np.radians(self.max_incidence_deg)))
-            & (rng.random(len(directions)) >= self.dropout)
+            & (rng.random(len(directions)) >= self.dropout + (1.0 - self.dropout) * self.range_loss(hits.t))
         )
         ranges = hits.t[valid] + rng.normal(scale=self.range_noise, size=int(valid.sum()))
         reflectivity = raycaster.mesh.reflectivity[hits.triangle[valid]]

@@ -2,7 +2,8 @@
 
 The road follows a :class:`Centreline`. Around it: slightly uneven ground, raised sidewalks whose
 road-side faces are kerbs, buildings with facade relief (pilasters, balconies, setbacks, awnings),
-poles and street lamps, parked cars, trees and bushes made of blobs, and street furniture. Every
+poles and street lamps, parked cars, trees and bushes made of blobs, street furniture and, at the
+layout's densities, people and stopped vehicles (:mod:`props`). Every
 size, gap and offset is drawn at random so that no stretch of the street repeats another.
 """
 
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbenet_core.synthetic.meshes import MeshBuilder, SceneMesh, box, cylinder, ellipsoid, height_field, pose
+from dbenet_core.synthetic.props import Part, add_parts, car, person
 
 
 @dataclass
@@ -89,6 +91,8 @@ class StreetLayout:
     road_half_width: float
     sidewalk_width: float
     sidewalk_height: float = 0.15
+    people_per_100m: float = 0.0
+    vehicles_per_100m: float = 0.0
 
 
 def _grey(rng: np.random.Generator, low: float, high: float) -> np.ndarray:
@@ -291,6 +295,28 @@ class StreetBuilder:
                            rng.uniform(0.1, 0.9, 3), yaw_offset=rng.uniform(-0.2, 0.2))
 
 
+    def add_people_and_traffic(self, s_start: float, s_stop: float) -> None:
+        """People on the sidewalks and stopped cars, vans and trucks in both lanes, at the layout's
+        densities (per 100 m of road)."""
+        rng, lay = self.rng, self.layout
+        length = (s_stop - s_start) / 100.0
+        for _ in range(rng.poisson(lay.people_per_100m * length)):
+            side = rng.choice([-1.0, 1.0])
+            lateral = side * (lay.road_half_width + rng.uniform(0.3, lay.sidewalk_width - 0.3))
+            self.place_parts(person(rng), rng.uniform(s_start, s_stop), lateral, lay.sidewalk_height,
+                             rng.uniform(-np.pi, np.pi))
+        for _ in range(rng.poisson(lay.vehicles_per_100m * length)):
+            lane = rng.choice([-0.5, 0.5]) * lay.road_half_width
+            self.place_parts(car(rng), rng.uniform(s_start, s_stop), lane + rng.uniform(-0.5, 0.5), 0.0,
+                             (0.0 if lane < 0 else np.pi) + rng.uniform(-0.05, 0.05))
+
+    def place_parts(self, parts: list[Part], s: float, lateral: float, z_above_ground: float, yaw_offset: float) -> None:
+        """Put a prop (:mod:`props`) standing ``z_above_ground`` over the terrain at (``s``, ``lateral``)."""
+        xy, heading = self.centreline.frame(s, lateral)
+        z = float(self.ground.height(xy)) + z_above_ground
+        add_parts(self.mesh, parts, pose(heading + yaw_offset, (xy[0], xy[1], z)))
+
+
 def street_scene(centreline: Centreline, ground: Ground, layout: StreetLayout, rng: np.random.Generator) -> SceneMesh:
     """The full street mesh along ``centreline`` (world frame, metres)."""
     builder = StreetBuilder(centreline, ground, layout, rng)
@@ -301,4 +327,5 @@ def street_scene(centreline: Centreline, ground: Ground, layout: StreetLayout, r
     builder.add_poles(s_start, s_stop)
     builder.add_parked_cars(s_start, s_stop)
     builder.add_street_furniture(s_start, s_stop)
+    builder.add_people_and_traffic(s_start, s_stop)
     return builder.mesh.build()

@@ -161,12 +161,13 @@ def _train_name(scene: str, index: int) -> str:
 
 
 def write_threedmatch_test(fragments: Sequence[Fragment], root: Path | str, benchmark: str = "3DMatch",
-                           overlap_radius: float = OVERLAP_RADIUS) -> list[GroundTruthPair]:
+                           overlap_radius: float = OVERLAP_RADIUS, allow_empty: bool = False) -> list[GroundTruthPair]:
     """Write the 3DMatch test layout under ``root``; returns the benchmark pairs written.
 
     ``fragments/<scene>/cloud_bin_<i>.ply`` in each fragment's own frame; for ``benchmark`` "3DMatch"
     the pairs with overlap > 0.30, for "3DLoMatch" those in (0.10, 0.30], written to
     ``benchmarks/<benchmark>/<scene>/gt.log`` (T_i_j maps j into i), ``gt.info`` and ``gt_overlap.log``.
+    No pair in the benchmark's range is an error unless ``allow_empty`` (a set written scene by scene).
     """
     if benchmark not in BENCHMARK_OVERLAPS:
         raise SyntheticError(f"unknown benchmark {benchmark!r}; expected one of {sorted(BENCHMARK_OVERLAPS)}")
@@ -177,7 +178,7 @@ def write_threedmatch_test(fragments: Sequence[Fragment], root: Path | str, benc
         for fragment in group:
             write_points(root / "fragments" / scene / f"cloud_bin_{fragment.index}.ply", fragment.points)
     selected = [p for p in fragment_pairs(fragments, overlap_radius, min_overlap=low) if low < p.overlap <= high]
-    if not selected:
+    if not selected and not allow_empty:
         raise SyntheticError(f"no fragment pair has an overlap in ({low}, {high}] for benchmark {benchmark}")
     written = []
     for scene, group in scenes.items():

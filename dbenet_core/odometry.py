@@ -236,15 +236,33 @@ class Odometry:
     def _hybrid(self, points: np.ndarray, stamp_s: float | None, times: np.ndarray | None,
                 prior: np.ndarray, tracking: bool) -> OdometryStep:
         """Track the scan from the prior (when ``tracking``: not after a gap); register it
-        globally on the segment's first pair, after a gap and when tracking fails."""
+        globally on the segment's first pair, after a gap and when tracking fails. After a gap
+        that the learned registration cannot bridge, the scan is tracked from the motion
+        extrapolated over the whole gap, judged by the health checks without the jump check."""
         self._apply_check()
         prepared = self.tracker.prepare(points, times, prior)
         prior_pose = self.pose @ prior
         if not tracking or self._poses_in_segment < 2:
-            return self._recover(points, prepared, stamp_s, prior_pose, None, velocity=True)
+            step = self._recover(points, prepared, stamp_s, prior_pose, None, velocity=True)
+            if step.accepted or self._poses_in_segment < 2 or stamp_s is None or not self._motion_seconds:
+                return step
+            self._rejections -= 1  # the rejection above is final only if tracking fails too
+            extrapolated = scale_motion(self._motion, (stamp_s - self._pose_stamp) / self._motion_seconds)
+            tracked = self.tracker.track(prepared, self.pose @ extrapolated, jump_check=False)
+            if tracked.reason is not None:
+                return self._reject(f"{step.reason}; tracking across the gap failed ({tracked.reason})",
+                                    result=step.result, estimator="learned", tracking=tracked)
+            return self._tracked(tracked, prepared, stamp_s, self.pose @ extrapolated,
+                                 [f"learned registration failed ({step.result.reason if step.result else step.reason}); "
+                                  "tracked across the gap from the extrapolated motion"])
         tracked = self.tracker.track(prepared, prior_pose)
         if tracked.reason is not None:
             return self._recover(points, prepared, stamp_s, prior_pose, tracked, velocity=False)
+        return self._tracked(tracked, prepared, stamp_s, prior_pose, [])
+
+    def _tracked(self, tracked: TrackResult, prepared: np.ndarray, stamp_s: float | None, prior_pose: np.ndarray,
+                 warnings: list[str]) -> OdometryStep:
+        """Accept a tracked pose; a new map keyframe is checked by the learned registration."""
         self.tracker.accept(tracked, prior_pose)
         previous = self.pose
         self._accept(tracked.pose, stamp_s)
@@ -254,7 +272,8 @@ class Odometry:
             self._submit_check(prepared, keyframe, stamp_s)
             self._apply_check()
         covariance = _moved(tracked.covariance, invert_transform(previous))
-        warnings, self._check_warning = [] if self._check_warning is None else [self._check_warning], None
+        if self._check_warning is not None:
+            warnings, self._check_warning = [*warnings, self._check_warning], None
         return OdometryStep(self.pose.copy(), True, False, 0, estimator="tracking",
                             motion=invert_transform(previous) @ self.pose, covariance=covariance, tracking=tracked,
                             check=self._check_outcome, warnings=warnings)

@@ -145,17 +145,22 @@ class Tracker:
             points = deskew(points, np.asarray(times, dtype=np.float64), scan_motion)
         return crop_range(points, self.min_range, self.max_range)
 
-    def track(self, points: np.ndarray, prior_pose: np.ndarray) -> TrackResult:
+    def track(self, points: np.ndarray, prior_pose: np.ndarray, jump_check: bool = True) -> TrackResult:
         """Register prepared ``[N, 3]`` points (sensor frame) to the map from ``prior_pose``
-        (T_odom_sensor) and run the health checks; the map must hold a keyframe."""
+        (T_odom_sensor) and run the health checks (the jump from the prior only with
+        ``jump_check``; without it, a poor guess, a second pass at 2 ``tracking_voxel`` refines the
+        first); the map must hold a keyframe."""
         config = self.config
         source = small_gicp.voxelgrid_sampling(points, config.tracking_voxel, config.threads)
         small_gicp.estimate_covariances(source, num_neighbors=10, num_threads=config.threads)
         target, tree = self.map.target()
         distance = 3.0 * self.threshold.sigma
-        result = small_gicp.align(target, source, tree, init_T_target_source=prior_pose, registration_type="GICP",
-                                  max_correspondence_distance=distance, num_threads=config.threads,
-                                  max_iterations=config.icp_iterations)
+        result = None
+        for guess_distance in (distance,) if jump_check else (distance, 2.0 * config.tracking_voxel):
+            result = small_gicp.align(target, source, tree, init_T_target_source=prior_pose if result is None
+                                      else result.T_target_source, registration_type="GICP",
+                                      max_correspondence_distance=guess_distance, num_threads=config.threads,
+                                      max_iterations=config.icp_iterations)
         pose = np.asarray(result.T_target_source)
         source_points = source.points()[:, :3]
         _, squared = tree.batch_nearest_neighbor_search(transform_points(source_points, pose), config.threads)
@@ -165,7 +170,7 @@ class Tracker:
         fitness = num_inliers / max(len(source_points), 1)
         rmse = float(np.sqrt(squared[inliers].mean())) if num_inliers else float("inf")
         information = np.asarray(result.H)[np.ix_(TRANSLATION_FIRST, TRANSLATION_FIRST)]
-        reason = self._health(pose, prior_pose, fitness, rmse, information)
+        reason = self._health(pose, prior_pose if jump_check else None, fitness, rmse, information)
         return TrackResult(pose, reason, fitness, rmse, num_inliers, len(source_points),
                            self._covariance(pose, information, float(result.error), num_inliers),
                            distance, points, int(result.iterations))
@@ -174,7 +179,7 @@ class Tracker:
         """Let an accepted estimate update the adaptive threshold."""
         self.threshold.update(invert_transform(prior_pose) @ result.pose)
 
-    def _health(self, pose: np.ndarray, prior_pose: np.ndarray, fitness: float, rmse: float,
+    def _health(self, pose: np.ndarray, prior_pose: np.ndarray | None, fitness: float, rmse: float,
                 information: np.ndarray) -> str | None:
         config = self.config
         if not np.isfinite(pose).all():
@@ -188,6 +193,8 @@ class Tracker:
             if not eigenvalues[-1] > 0 or eigenvalues[0] / eigenvalues[-1] < config.min_information_ratio:
                 return (f"tracking degenerate: {name} information eigenvalue ratio "
                         f"{eigenvalues[0] / max(eigenvalues[-1], 1e-300):.2e} < {config.min_information_ratio}")
+        if prior_pose is None:
+            return None
         rotation_deg, translation = motion_magnitude(invert_transform(prior_pose) @ pose)
         if translation > config.max_correction or rotation_deg > config.max_correction_deg:
             return (f"tracking jump: {translation:.2f} m / {rotation_deg:.1f} deg from the prior "

@@ -98,7 +98,8 @@ def test_evaluate_kitti_on_a_sequence_of_the_real_scans(shared_data, tmp_path):
                             voxel=dataclasses.replace(config.voxel, max_range=40.0))
     report = evaluate_kitti(tmp_path, ["08"], config, min_distance=0.5, progress=False)
     assert report.summary["pairs"] == 1 and report.summary["success"] == 1.0
-    assert report.summary["RTE_cm"] < 30.0 and report.summary["RRE_deg"] < 1.0
+    # measured RTE 0.33 cm, RRE 0.030 deg against the ICP reference (2026-12-17); the limits are 3x
+    assert report.summary["RTE_cm"] < 1.0 and report.summary["RRE_deg"] < 0.09
 
 
 def test_eval_kitti_without_sequences_exits_2(tmp_path, capsys):
@@ -112,7 +113,7 @@ def test_eval_pairs_from_a_list(shared_data, tmp_path, capsys):
     listing.write_text(f"# source target ground truth\n{pair / 'cloud_bin_5.npy'} {pair / 'cloud_bin_0.npy'} {pair / 'gt_T_5_to_0.txt'}\n")
     assert main(["eval", "pairs", str(listing), "--descriptor", "fpfh", "--json", "--quiet"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["summary"]["success"] == 1.0 and report["rows"][0]["rotation_error_deg"] < 15.0
+    assert report["summary"]["success"] == 1.0 and report["rows"][0]["rotation_error_deg"] < 3.0  # measured 1.04 deg
     listing.write_text("only-one-field\n")
     assert main(["eval", "pairs", str(listing), "--descriptor", "fpfh", "--quiet"]) == 2
     assert "expected 'SOURCE TARGET GROUND_TRUTH'" in capsys.readouterr().err

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
-from dbenet_core.config import RegistrationConfig, preset, with_voxel_size
+from dbenet_core.config import PRESETS, ConfigError, PresetChoice, RegistrationConfig, choose_preset, preset, with_voxel_size
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
 from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 
@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     registration = commands.add_parser("register", help="register SOURCE onto TARGET (prints T_target_source)")
     registration.add_argument("source", help="source cloud (.ply .pcd .npy .bin)")
     registration.add_argument("target", help="target cloud (.ply .pcd .npy .bin)")
-    _add_pipeline_arguments(registration, default_preset="indoor")
+    _add_pipeline_arguments(registration, default_preset="auto")
     registration.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     registration.add_argument("--out", help="write the source cloud mapped into the target frame to this .ply")
     registration.set_defaults(handler=_register)
@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"degrees, success threshold (default {PAIR_MAX_ROTATION_DEG:g})")
     pairs.add_argument("--max-translation-error", type=float, default=PAIR_MAX_TRANSLATION,
                        help=f"metres, success threshold (default {PAIR_MAX_TRANSLATION:g})")
-    _add_pipeline_arguments(pairs, default_preset="indoor")
+    _add_pipeline_arguments(pairs, default_preset="auto")
     _add_report_arguments(pairs, _eval_pairs)
 
     for name, (_, description) in LAZY_SUBCOMMANDS.items():
@@ -112,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_pipeline_arguments(parser: argparse.ArgumentParser, default_preset: str) -> None:
     """The preset and its overrides; every override defaults to None, meaning "the preset's"."""
-    parser.add_argument("--preset", choices=["indoor", "outdoor"], default=default_preset, help=f"default: {default_preset}")
+    automatic = default_preset == "auto"
+    parser.add_argument("--preset", choices=(["auto"] if automatic else []) + sorted(PRESETS), default=default_preset,
+                        help=f"default: {default_preset}" + (" (chosen from the clouds' extent and spacing)" if automatic else ""))
     parser.add_argument("--descriptor", choices=["dbenet", "fpfh"], help="default: the preset's (dbenet)")
     parser.add_argument("--model", help="shipped model name (indoor, outdoor) or checkpoint path (default: the preset's)")
     parser.add_argument("--device", help="torch device of the network, e.g. cpu or cuda (default: the preset's, cpu)")
@@ -136,9 +138,12 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def config_from_args(args: argparse.Namespace) -> RegistrationConfig:
-    """The preset with the command-line overrides applied (an option left out keeps the preset's value)."""
-    config = preset(args.preset)
+def config_from_args(args: argparse.Namespace, choice: PresetChoice | None = None) -> RegistrationConfig:
+    """The preset (``choice`` for ``--preset auto``) with the command-line overrides applied (an
+    option left out keeps the preset's value)."""
+    if args.preset == "auto" and choice is None:
+        raise ConfigError("--preset auto is chosen from the clouds: pass their PresetChoice")
+    config = preset(choice.name if args.preset == "auto" else args.preset)
     if args.voxel is not None:
         config = with_voxel_size(config, args.voxel)
     descriptor = _given(("name", args.descriptor), ("model", args.model), ("device", args.device))
@@ -158,14 +163,16 @@ def _given(*overrides: tuple[str, object]) -> dict[str, object]:
     return {name: value for name, value in overrides if value is not None}
 
 
-def format_result(result: RegistrationResult) -> str:
-    """Human-readable lines: verdict, T_target_source, figures and stage timings (seconds)."""
+def format_result(result: RegistrationResult, preset_name: str | None = None) -> str:
+    """Human-readable lines: verdict, the preset (when given), T_target_source, figures and stage
+    timings (seconds)."""
     verdict = "accepted" if result.accepted else f"rejected: {result.reason}"
     matrix = np.array2string(result.transformation, precision=6, suppress_small=True)
     timings = ", ".join(f"{stage} {seconds:.3f}" for stage, seconds in result.timings.items())
     return "\n".join(
-        [
-            verdict,
+        [verdict]
+        + ([f"preset {preset_name}"] if preset_name else [])
+        + [
             "T_target_source =",
             matrix,
             f"fitness {result.fitness:.4f}  inlier_rmse {result.inlier_rmse:.4f} m  "
@@ -178,15 +185,18 @@ def format_result(result: RegistrationResult) -> str:
 def _register(args: argparse.Namespace) -> int:
     from dbenet_core.geometry import transform_points
     from dbenet_core.io import check_output_ply, read_points, write_points
-    from dbenet_core.registration import register
+    from dbenet_core.registration import register, validate_points
 
-    config = config_from_args(args)
     out = None if args.out is None else check_output_ply(args.out)
     source, target = read_points(args.source), read_points(args.target)
+    choice = choose_preset(validate_points(source, "source"), validate_points(target, "target")) if args.preset == "auto" else None
+    config = config_from_args(args, choice)
     for role, points in (("source", source), ("target", target)):
         check_voxel_size(role, points, config.voxel.voxel_size)
     result = register(source, target, config)
-    print(json.dumps(result.to_dict()) if args.json else format_result(result), flush=True)
+    chosen = {"preset": choice.name if choice else args.preset, "preset_choice": dataclasses.asdict(choice) if choice else None}
+    text = format_result(result, choice.describe() if choice else args.preset)
+    print(json.dumps({**chosen, **result.to_dict()}) if args.json else text, flush=True)
     if out is not None:
         write_points(out, transform_points(source, result.transformation))
     return EXIT_ACCEPTED if result.accepted else EXIT_REJECTED
@@ -231,7 +241,11 @@ def _eval_kitti(args: argparse.Namespace) -> int:
 def _eval_pairs(args: argparse.Namespace) -> int:
     from dbenet_core.evaluation import evaluate_pairs
 
-    report = evaluate_pairs(args.list, config_from_args(args), args.max_rotation_error, args.max_translation_error, not args.quiet)
+    def config_for(source: np.ndarray, target: np.ndarray) -> tuple[str, RegistrationConfig]:
+        choice = choose_preset(source, target) if args.preset == "auto" else None
+        return (choice.describe() if choice else args.preset), config_from_args(args, choice)
+
+    report = evaluate_pairs(args.list, config_for, args.max_rotation_error, args.max_translation_error, not args.quiet)
     return _print_report(report, args)
 
 

@@ -12,7 +12,7 @@ import json
 import platform
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 from tqdm import tqdm
@@ -265,18 +265,23 @@ def read_pair_list(path: str | Path) -> list[PairRow]:
 
 def evaluate_pairs(
     list_path: str | Path,
-    config: RegistrationConfig,
+    config: RegistrationConfig | Callable[[np.ndarray, np.ndarray], tuple[str, RegistrationConfig]],
     max_rotation_deg: float = PAIR_MAX_ROTATION_DEG,
     max_translation: float = PAIR_MAX_TRANSLATION,
     progress: bool = True,
 ) -> BenchmarkReport:
     """Register every listed pair; a pair succeeds when rotation error < ``max_rotation_deg`` and
-    translation error < ``max_translation`` (m) against its ground truth."""
-    rows = []
+    translation error < ``max_translation`` (m) against its ground truth. ``config`` is one
+    configuration for every pair, or a function of (source, target) points returning the preset's
+    name and the configuration for that pair (``--preset auto``); the rows name it."""
+    rows, configs = [], []
     for pair in tqdm(read_pair_list(list_path), desc="pairs", disable=not progress):
         truth = read_transform(pair.ground_truth)
-        result = register(read_points(pair.source), read_points(pair.target), config)
-        rows.append(_pair_row(pair, result, truth, max_rotation_deg, max_translation))
+        source, target = read_points(pair.source), read_points(pair.target)
+        name, pair_config = ("", config) if isinstance(config, RegistrationConfig) else config(source, target)
+        result = register(source, target, pair_config)
+        rows.append({**({"preset": name} if name else {}), **_pair_row(pair, result, truth, max_rotation_deg, max_translation)})
+        configs.append(pair_config)
     summary = {
         "pairs": len(rows),
         "success": _mean(float(row["success"]) for row in rows),
@@ -287,10 +292,10 @@ def evaluate_pairs(
     protocol = {
         "list": str(list_path),
         "success": f"rotation error < {max_rotation_deg} deg and translation error < {max_translation} m",
-        "descriptor": config.descriptor.name,
+        "descriptor": ", ".join(sorted({pair_config.descriptor.name for pair_config in configs})),
         "machine": _machine(),
     }
-    return BenchmarkReport("Pair list evaluation", protocol, rows, summary, config.to_dict())
+    return BenchmarkReport("Pair list evaluation", protocol, rows, summary, configs[0].to_dict() if all(c == configs[0] for c in configs) else {})
 
 
 def _pair_row(pair: PairRow, result: RegistrationResult, truth: np.ndarray, max_rotation_deg: float, max_translation: float) -> dict[str, Any]:

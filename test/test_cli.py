@@ -57,7 +57,7 @@ def test_register_in_a_subprocess_writes_the_aligned_cloud(shared_data, tmp_path
         cwd=REPOSITORY, capture_output=True, text=True, timeout=120,
     )
     assert completed.returncode == 0, completed.stderr
-    assert completed.stdout.startswith("accepted") and "T_target_source" in completed.stdout
+    assert completed.stdout.startswith("accepted\npreset indoor (auto: extent") and "T_target_source" in completed.stdout
     source_points = read_points(shared_data / source)
     written = read_points(aligned)
     expected = transform_points(source_points, read_transform(shared_data / truth))
@@ -95,7 +95,7 @@ def test_unusable_input_exits_2_with_a_one_line_reason(tmp_path, capsys, good_cl
         path.write_bytes(content)
     elif content is not None:
         np.save(path, content)
-    assert main(["register", str(path), str(good_cloud), "--descriptor", "fpfh", "--voxel", "0.05"]) == 2
+    assert main(["register", str(path), str(good_cloud), "--descriptor", "fpfh", "--voxel", "0.05", "--preset", "indoor"]) == 2
     error = capsys.readouterr().err
     assert message in error and error.count("\n") == 1
     if name in ("missing.ply", "garbage.npy", "cloud.xyz"):
@@ -117,13 +117,13 @@ def test_bad_option_exits_2(good_cloud, capsys):
 def test_unrelated_clouds_are_rejected_with_exit_1(tmp_path, capsys, good_cloud):
     noise = tmp_path / "noise.npy"
     np.save(noise, np.random.default_rng(5).uniform(-5.0, 5.0, (3000, 3)).astype(np.float32))
-    code, result = run_json(capsys, ["register", str(noise), str(good_cloud), "--descriptor", "fpfh", "--voxel", "0.05"])
+    code, result = run_json(capsys, ["register", str(noise), str(good_cloud), "--descriptor", "fpfh", "--voxel", "0.05", "--preset", "indoor"])
     assert code == 1 and result["accepted"] is False and result["reason"].startswith(("gate", "matching"))
 
 
 def test_training_subcommand_is_imported_only_when_chosen(monkeypatch, capsys, good_cloud):
     monkeypatch.setitem(sys.modules, "dbenet_core.training.cli", None)
-    assert main(["register", str(good_cloud), str(good_cloud), "--descriptor", "fpfh", "--voxel", "0.05"]) == 0
+    assert main(["register", str(good_cloud), str(good_cloud), "--descriptor", "fpfh", "--voxel", "0.05", "--preset", "indoor"]) == 0
     assert main(["train", "--help"]) == 2
     assert "dbenet train: unavailable" in capsys.readouterr().err
 
@@ -162,3 +162,15 @@ def test_any_input_error_of_the_family_exits_2_with_one_line(good_cloud, capsys)
     assert main(["register", str(good_cloud), str(good_cloud), "--descriptor", "fpfh", "--keypoints", "-5"]) == 2
     error = capsys.readouterr().err
     assert error.startswith("dbenet: error: match.num_keypoints must be None or an integer of at least 1") and error.count("\n") == 1
+
+
+def test_register_chooses_the_preset_from_the_clouds_and_says_so(shared_data, capsys):
+    """The default --preset auto: the KITTI pair gets the outdoor preset, printed and in --json."""
+    source, target, truth, *_ = REAL_PAIRS["kitti_1_to_0"]
+    code, result = run_json(capsys, ["register", str(shared_data / source), str(shared_data / target), "--descriptor", "fpfh"])
+    assert code == 0 and result["preset"] == "outdoor" and result["preset_choice"]["extent"] > 50.0
+    rotation_error, translation_error = transform_errors(np.array(result["transformation"]), read_transform(shared_data / truth))
+    assert rotation_error < 1.0 and translation_error < 0.3
+    assert main(["register", str(shared_data / source), str(shared_data / target), "--descriptor", "fpfh",
+                 "--preset", "outdoor"]) == 0
+    assert capsys.readouterr().out.startswith("accepted\npreset outdoor\nT_target_source")

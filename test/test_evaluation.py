@@ -114,6 +114,7 @@ def test_eval_pairs_from_a_list(shared_data, tmp_path, capsys):
     assert main(["eval", "pairs", str(listing), "--descriptor", "fpfh", "--json", "--quiet"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["summary"]["success"] == 1.0 and report["rows"][0]["rotation_error_deg"] < 3.0  # measured 1.04 deg
+    assert report["rows"][0]["preset"].startswith("indoor (auto: extent"), "the default --preset auto, per pair"
     listing.write_text("only-one-field\n")
     assert main(["eval", "pairs", str(listing), "--descriptor", "fpfh", "--quiet"]) == 2
     assert "expected 'SOURCE TARGET GROUND_TRUTH'" in capsys.readouterr().err

@@ -1,0 +1,35 @@
+"""Configuration: presets, their one place of defaults, and ``--preset auto``'s choice."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dbenet_core.config import INDOOR_MAX_EXTENT, ConfigError, choose_preset, preset
+from dbenet_core.errors import InputError
+from dbenet_core.io import read_points
+
+
+def test_auto_preset_is_outdoor_for_a_kitti_scan_and_indoor_for_a_3dmatch_fragment(shared_data):
+    scan = read_points(shared_data / "kitti" / "seq00_000000_000001" / "000000.bin")
+    fragment = read_points(shared_data / "3dmatch" / "redkitchen_0_5" / "cloud_bin_0.npy")
+    outdoor, indoor = choose_preset(scan), choose_preset(fragment)
+    assert outdoor.name == "outdoor" and outdoor.extent > INDOOR_MAX_EXTENT
+    assert indoor.name == "indoor" and indoor.extent < INDOOR_MAX_EXTENT and indoor.spacing < 0.05
+    assert choose_preset(fragment, scan).name == "outdoor", "a pair is as large as its larger cloud"
+    assert indoor.describe().startswith("indoor (auto: extent 4")
+
+
+def test_auto_preset_reads_sparse_small_clouds_as_outdoor_and_ignores_stray_points():
+    rng = np.random.default_rng(0)
+    room = rng.uniform(0.0, 4.0, (20000, 3))
+    assert choose_preset(room).name == "indoor"
+    assert choose_preset(np.vstack([room, [[500.0, 0.0, 0.0]]])).name == "indoor", "one stray point is not the extent"
+    assert choose_preset(rng.uniform(0.0, 10.0, (300, 3))).name == "outdoor", "points 1 m apart"
+    with pytest.raises(ConfigError, match="at least 2 finite points"):
+        choose_preset(np.full((5, 3), np.nan))
+
+
+def test_configuration_errors_are_input_errors():
+    with pytest.raises(InputError, match="unknown preset"):
+        preset("underwater")

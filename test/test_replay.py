@@ -16,6 +16,8 @@ from dbenet_core.synthetic import generate_drive, write_kitti_sequence
 from dbenet_ros.replay import main as replay_main
 from msg_tools.bags import BagCloud, MalformedCloud, iter_messages, iter_pointclouds
 from msg_tools.kitti2bag import convert
+from msg_tools.messages import stamp_ns_of
+from msg_tools.poses import pose_to_matrix
 
 KITTI_00_TIMES = "0.000000e+00\n1.036400e-01\n"
 FAST = ["--descriptor", "fpfh", "-p", "voxel_size:=0.5"]
@@ -51,7 +53,8 @@ def test_replay_of_real_kitti_scans_writes_every_output_and_matches_icp(shared_d
     assert len(estimate) == 2 and np.allclose(estimate[0], np.eye(4))
     reference = read_icp_reference(shared_data / "kitti" / "seq00_000000_000001" / "T_velo1_to_velo0_icp.txt")
     rotation_error, translation_error = transform_errors(np.linalg.inv(estimate[0]) @ estimate[1], reference)
-    assert translation_error < 0.3 and rotation_error < 1.0, (translation_error, rotation_error)
+    # FPFH + point-to-plane ICP at 0.7 m voxels measured 1.5 cm / 0.0056 deg against the ICP reference (2026-12-17)
+    assert translation_error < 0.04 and rotation_error < 0.02, (translation_error, rotation_error)
 
     tum = np.loadtxt(out / "trajectory_tum.txt")
     assert tum.shape == (2, 8) and tum[1, 0] == pytest.approx(0.10364)
@@ -71,6 +74,14 @@ def test_replay_of_real_kitti_scans_writes_every_output_and_matches_icp(shared_d
     odometry = [msg for topic, _, _, msg in iter_messages(out / "bag", ["/odometry"])]
     assert odometry[1].header.frame_id == "odom" and odometry[1].child_frame_id == "velo_link"
     assert np.diag(odometry[1].pose.covariance.reshape(6, 6)).min() > 0
+    tf = [msg for topic, _, _, msg in iter_messages(out / "bag", ["/tf"])]
+    assert len(tf) == len(odometry) == len(estimate)
+    for message, pose, odometry_message in zip(tf, estimate, odometry):
+        (transform,) = message.transforms
+        assert (transform.header.frame_id, transform.child_frame_id) == ("odom", "velo_link")
+        assert stamp_ns_of(transform.header) == stamp_ns_of(odometry_message.header)
+        t, q = transform.transform.translation, transform.transform.rotation
+        np.testing.assert_allclose(pose_to_matrix((t.x, t.y, t.z), (q.x, q.y, q.z, q.w)), pose, atol=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +107,8 @@ def test_replay_selection_and_a_ground_truth_file_agree_with_the_bag_ground_trut
     assert bag_metrics["counts"]["frames"] == 4 and bag_metrics["counts"]["accepted"] == 3
     assert file_metrics["ground_truth"] == "file"
     assert bag_metrics["ate_m"]["rmse"] == pytest.approx(file_metrics["ate_m"]["rmse"], abs=1e-6)
-    assert bag_metrics["ate_m"]["rmse"] < 0.3 and bag_metrics["rpe_rotation_deg"]["max"] < 1.0
+    # measured ATE RMSE 3.7 mm, largest RPE rotation 0.022 deg (2026-12-17)
+    assert bag_metrics["ate_m"]["rmse"] < 0.01 and bag_metrics["rpe_rotation_deg"]["max"] < 0.06
     stamps = np.loadtxt(from_bag / "trajectory_tum.txt")[:, 0]
     assert np.allclose(np.diff(stamps), 0.2, atol=1e-6), "every second scan of a 10 Hz drive"
 

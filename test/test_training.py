@@ -314,7 +314,8 @@ def test_model_report_registers_the_real_redkitchen_pair_with_fpfh(shared_data):
     name, source, target, truth = [pair for pair in real_pairs("indoor", shared_data) if "redkitchen" in pair[0]][0]
     evaluation = evaluate_pair(name, source, target, truth, "indoor", "fpfh", "indoor")
     assert evaluation.success and evaluation.matched
-    assert evaluation.rotation_error_deg < 15.0 and evaluation.translation_error_m < 0.3
+    # measured 1.04 deg / 1.8 cm (2026-12-17); the limits are 3x
+    assert evaluation.rotation_error_deg < 3.0 and evaluation.translation_error_m < 0.055
     assert summarise([evaluation])["real/fpfh"]["success"] == 1.0
 
 

@@ -155,4 +155,4 @@ def test_a_bag_paced_by_diagnostics_drives_the_register_node_process(drive_bag, 
     indices = [bag_stamps.index(stamp_ns_of(m.header)) for m in odometry]
     assert indices == list(range(NUM_SCANS)), "paced by the node's diagnostics, no scan is dropped"
     estimate = np.array([pose_msg_to_matrix(m.pose.pose) for m in odometry])
-    assert absolute_trajectory_error(estimate, truth[indices]).rmse < 0.3
+    assert absolute_trajectory_error(estimate, truth[indices]).rmse < 0.005  # measured 1.6 mm (2026-12-17)

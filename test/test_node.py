@@ -150,7 +150,7 @@ def test_sequential_mode_follows_a_synthetic_drive_with_sim_time(context, drive)
     estimate = np.array([pose_msg_to_matrix(msg.pose.pose) for msg in odometry])
     truth = np.linalg.inv(drive.poses[0]) @ drive.poses
     ate = absolute_trajectory_error(estimate, truth)
-    assert ate.rmse < 0.3, f"ATE RMSE {ate.rmse:.3f} m over {np.linalg.norm(truth[-1][:3, 3]):.1f} m"
+    assert ate.rmse < 0.025, f"ATE RMSE {ate.rmse:.3f} m over {np.linalg.norm(truth[-1][:3, 3]):.1f} m"
     variances = np.array([np.diag(np.reshape(msg.pose.covariance, (6, 6))) for msg in odometry])
     assert (variances > 0).all()
     assert (np.diff(variances[:, 0]) >= 0).all(), "the position variance accumulates along the drive"
@@ -187,7 +187,7 @@ def test_pair_mode_returns_the_known_transform_in_the_target_frame(context, driv
     assert pose.header.frame_id == "target_frame"
     assert stamp_ns_of(pose.header) == target_stamp + 20_000_000
     rotation_error, translation_error = transform_errors(pose_msg_to_matrix(pose.pose.pose), truth)
-    assert translation_error < 0.2 and rotation_error < 1.0, (translation_error, rotation_error)
+    assert translation_error < 0.018 and rotation_error < 0.05, (translation_error, rotation_error)  # 5.9 mm, 0.018 deg
     assert np.linalg.eigvalsh(np.reshape(pose.pose.covariance, (6, 6))).min() > 0
     assert level_of(status) == 0 and int(values_of(status)["inliers"]) > 0
     assert received == 3, "frames_received counts messages (like frames_dropped), not pairs"
@@ -432,7 +432,7 @@ def test_pair_mode_with_the_shipped_jump_gates_accepts_a_pair_30m_and_90deg_apar
     assert level_of(status) == 0, status.message
     rotation_error, translation_error = transform_errors(pose_msg_to_matrix(probe.outputs("pose")[0].pose.pose),
                                                          T_target_source)
-    assert translation_error < 0.2 and rotation_error < 1.0, (translation_error, rotation_error)
+    assert translation_error < 0.02 and rotation_error < 0.15, (translation_error, rotation_error)  # 7.5 mm, 0.056 deg
 
 
 BASE_TO_SENSOR = [1.2, -0.4, 1.8, 0.03, -0.05, math.pi / 2]  # x y z (m), roll pitch yaw (rad): yawed 90 deg

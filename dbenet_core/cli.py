@@ -1,4 +1,4 @@
-"""The ``dbenet`` command line: ``register``, ``eval 3dmatch|kitti|pairs``, ``train``, ``synth``, ``adapt``.
+"""The ``dbenet`` command line: ``register``, ``eval 3dmatch|kitti|pairs|real``, ``train``, ``synth``, ``adapt``.
 
 Thin: parse, call the library, print. Exit codes of ``register``: 0 accepted, 1 rejected (the
 reason is printed), 2 unusable input (one-line reason on stderr). ``train`` and ``synth`` live in
@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
+from dbenet_core import yardstick
 from dbenet_core.config import PRESETS, ConfigError, PresetChoice, RegistrationConfig, choose_preset, preset, with_voxel_size
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
 from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
@@ -104,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"metres, success threshold (default {PAIR_MAX_TRANSLATION:g})")
     _add_pipeline_arguments(pairs, default_preset="auto")
     _add_report_arguments(pairs, _eval_pairs)
+
+    real = evaluation.add_parser("real", help="the real-data yardstick: dbenet next to FPFH on real pairs at random poses")
+    yardstick.add_arguments(real)
+    real.set_defaults(handler=_eval_real)
 
     for name, (_, description) in LAZY_SUBCOMMANDS.items():
         commands.add_parser(name, help=f"{description} (see 'dbenet {name} --help')", add_help=False)
@@ -236,6 +241,11 @@ def _eval_kitti(args: argparse.Namespace) -> int:
     sequences = [f"{int(sequence):02d}" if sequence.isdigit() else sequence for sequence in args.sequences]
     report = evaluate_kitti(args.root, sequences, config_from_args(args), args.min_distance, args.max_pairs, not args.quiet)
     return _print_report(report, args)
+
+
+def _eval_real(args: argparse.Namespace) -> int:
+    yardstick.run(args)
+    return EXIT_ACCEPTED
 
 
 def _eval_pairs(args: argparse.Namespace) -> int:

@@ -12,7 +12,7 @@ Every sample is a deterministic function of (seed, epoch, index), so training re
 Augmentation per cloud: voxel subsampling at ``voxel_size`` (one input point per voxel), a crop of the
 ``crop_voxels`` voxels nearest to a random point of the overlap, and a random rotation about the cloud's
 centroid: any axis and up to ``max_rotation_deg`` indoors (``rotation="so3"``), about the vertical z axis
-outdoors (``rotation="z"``: LiDAR scans share gravity, as in FCGF's KITTI training).
+outdoors (``rotation="z"``, plus a tilt of up to ``LIDAR_TILT_DEG``: LiDAR scans share gravity to a few degrees).
 """
 
 from __future__ import annotations
@@ -31,6 +31,9 @@ from dbenet_core.geometry import transform_points
 from dbenet_core.sparse import quantize
 
 RotationMode = Literal["so3", "z", "none"]
+LIDAR_TILT_DEG = 5.0
+"""Tilt (degrees, about a random horizontal axis) added to the yaw of LiDAR samples: a handheld or
+vehicle-mounted sensor is level only to a few degrees (the real-data yardstick re-poses with a yaw)."""
 
 
 class TrainingDataError(InputError):
@@ -54,6 +57,7 @@ class AugmentConfig:
     voxel_size: float
     rotation: RotationMode = "so3"
     max_rotation_deg: float = 360.0
+    max_tilt_deg: float = 0.0
     crop_voxels: int | None = 3000
     overlap_radius_factor: float = 1.5
 
@@ -63,7 +67,7 @@ class AugmentConfig:
 
     @classmethod
     def outdoor(cls, voxel_size: float = 0.3, crop_voxels: int | None = 3000) -> "AugmentConfig":
-        return cls(voxel_size=voxel_size, rotation="z", crop_voxels=crop_voxels)
+        return cls(voxel_size=voxel_size, rotation="z", crop_voxels=crop_voxels, max_tilt_deg=LIDAR_TILT_DEG)
 
 
 def _voxel_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -72,8 +76,10 @@ def _voxel_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return points[np.sort(first.numpy())].astype(np.float32)
 
 
-def _random_rotation(points: np.ndarray, mode: RotationMode, max_deg: float, rng: np.random.Generator) -> np.ndarray:
-    """4 x 4 rotation about the centroid of ``points``: random axis (so3) or z, angle in [0, max_deg)."""
+def _random_rotation(points: np.ndarray, mode: RotationMode, max_deg: float, rng: np.random.Generator,
+                     max_tilt_deg: float = 0.0) -> np.ndarray:
+    """4 x 4 rotation about the centroid of ``points``: random axis (so3) or z, angle in [0, max_deg),
+    then (with ``max_tilt_deg`` > 0) a tilt in [0, max_tilt_deg) about a random horizontal axis."""
     T = np.eye(4)
     if mode == "none":
         return T
@@ -81,6 +87,10 @@ def _random_rotation(points: np.ndarray, mode: RotationMode, max_deg: float, rng
     axis /= np.linalg.norm(axis)
     angle = np.deg2rad(rng.uniform(0.0, max_deg))
     R = Rotation.from_rotvec(axis * angle).as_matrix()
+    if max_tilt_deg > 0.0:
+        heading = rng.uniform(0.0, 2.0 * np.pi)
+        tilt_axis = np.array([np.cos(heading), np.sin(heading), 0.0])
+        R = Rotation.from_rotvec(tilt_axis * np.deg2rad(rng.uniform(0.0, max_tilt_deg))).as_matrix() @ R
     centroid = points.mean(axis=0)
     T[:3, :3] = R
     T[:3, 3] = centroid - R @ centroid
@@ -107,8 +117,8 @@ def prepare_pair(points0: np.ndarray, points1: np.ndarray, T_1_0: np.ndarray, au
     if augment.crop_voxels is not None:
         points0, points1 = _crop_to_overlap(points0, points1, T_1_0, augment.crop_voxels,
                                             augment.overlap_radius_factor * augment.voxel_size, rng, name)
-    R0 = _random_rotation(points0, augment.rotation, augment.max_rotation_deg, rng)
-    R1 = _random_rotation(points1, augment.rotation, augment.max_rotation_deg, rng)
+    R0 = _random_rotation(points0, augment.rotation, augment.max_rotation_deg, rng, augment.max_tilt_deg)
+    R1 = _random_rotation(points1, augment.rotation, augment.max_rotation_deg, rng, augment.max_tilt_deg)
     T = R1 @ T_1_0 @ np.linalg.inv(R0)
     return TrainingPair(transform_points(points0, R0), transform_points(points1, R1), T, name)
 

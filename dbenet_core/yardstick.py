@@ -1,0 +1,305 @@
+"""The real-data yardstick: dbenet next to FPFH on every real pair with ground truth, at random poses.
+
+``dbenet eval real --shared-data ../shared/data`` runs both descriptors through the one
+:func:`~dbenet_core.registration.register_features` core with the presets' settings (``indoor`` for
+depth-camera data, ``outdoor`` for LiDAR) on four groups of real pairs:
+
+- ``3dmatch``: the two 3DMatch pairs of ``3dmatch/`` (indoor);
+- ``kinect``: the five RGB-D frames of ``train/slambook2_ch5_kinect`` fused with Open3D's TSDF
+  integration (a uniform 2 cm volume) into fragments ({0, 1} / {2, 3, 4} and {0, 1, 2} / {3, 4}), each in the frame of its
+  first camera (indoor);
+- ``kitti``: the KITTI pair of ``kitti/`` against its ICP-refined reference (outdoor);
+- ``hilti``: the Hilti OS0 keyframes 20-29 of ``train/hilti_os0``: every other one (20, 22, ...)
+  paired with the keyframe 1, 2 and 4 later (11 pairs, 1.3-5 m apart; outdoor). Keyframes 0-19 are training data (docs/MODELS.md) and never enter the yardstick.
+
+Each pair is registered at its recorded pose and under ``poses`` seeded random re-posings of the
+source: any rotation about its centroid for depth-camera data, a yaw about the sensor plus a
+horizontal shift of up to 5 m for LiDAR. A trial succeeds when RE < 15 deg and TE < 0.3 m indoors,
+RRE < 5 deg and RTE < 2 m for LiDAR ("precise": < 1 deg and < 0.3 m). The inlier ratio is the
+fraction of the matched keypoints within 0.10 m (indoor) / 1.2 m (LiDAR) of each other under the
+ground truth, as in training validation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from dbenet_core.config import DescriptorConfig, RegistrationConfig, preset
+from dbenet_core.features import set_torch_threads
+from dbenet_core.geometry import transform_errors, transform_points
+
+GROUP_SETTING = {"3dmatch": "indoor", "kinect": "indoor", "kitti": "outdoor", "hilti": "outdoor"}
+SUCCESS_LIMITS = {"indoor": (15.0, 0.3), "outdoor": (5.0, 2.0)}
+PRECISE_LIMITS = (1.0, 0.3)
+INLIER_DISTANCE = {"indoor": 0.10, "outdoor": 1.2}
+LIDAR_MAX_SHIFT_M = 5.0
+HILTI_TEST_FRAMES = range(20, 30)
+HILTI_GAPS = (1, 2, 4)
+HILTI_TARGET_STRIDE = 2
+KINECT_SPLITS = ((0, 1), (2, 3, 4)), ((0, 1, 2), (3, 4))
+# Open3D 0.20's ScalableTSDFVolume extracts no points from these frames; a UniformTSDFVolume over the
+# frames' bounds at 2 cm (below the indoor preset's 2.5 cm voxels) does.
+TSDF_VOXEL_M, TSDF_TRUNCATION_M, KINECT_MAX_DEPTH_M = 0.02, 0.06, 4.0
+THREEDMATCH_PAIRS = (("geotransformer_demo", "src.npy", "ref.npy", "gt.npy"),
+                     ("redkitchen_0_5", "cloud_bin_5.npy", "cloud_bin_0.npy", "gt_T_5_to_0.txt"))
+
+
+@dataclass(frozen=True)
+class RealPair:
+    """A real pair: ``source`` and ``target`` ``[N, 3]`` metres in their own frames, and the ground
+    truth ``T_target_source``."""
+
+    group: str
+    name: str
+    source: np.ndarray
+    target: np.ndarray
+    T_target_source: np.ndarray
+
+
+@dataclass
+class Trial:
+    """One registration of one pair at one pose with one descriptor (errors in deg and m)."""
+
+    group: str
+    pair: str
+    pose: int
+    descriptor: str
+    accepted: bool
+    success: bool
+    precise: bool
+    inlier_ratio: float
+    rotation_error_deg: float
+    translation_error_m: float
+    seconds: float
+
+
+def kinect_fragments(folder: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """TSDF-fused fragments of the RGB-D frames in ``folder``: (frames, points [N, 3] in the frame of
+    the fragment's first camera, T_world_camera of that camera), for each half of ``KINECT_SPLITS``."""
+    import open3d as o3d
+
+    intrinsics = json.loads((folder / "intrinsics.json").read_text())
+    camera = o3d.camera.PinholeCameraIntrinsic(intrinsics["width"], intrinsics["height"], intrinsics["fx"],
+                                               intrinsics["fy"], intrinsics["cx"], intrinsics["cy"])
+    poses = np.loadtxt(folder / "poses_icp.txt").reshape(-1, 4, 4)
+    depth_paths = sorted((folder / "depth").glob("*.png"))
+    color_paths = sorted((folder / "color").glob("*.png"))
+    fragments = []
+    for split in KINECT_SPLITS:
+        for frames in split:
+            images = [o3d.geometry.RGBDImage.create_from_color_and_depth(
+                o3d.io.read_image(str(color_paths[frame])), o3d.io.read_image(str(depth_paths[frame])),
+                depth_scale=intrinsics["depth_scale"], depth_trunc=KINECT_MAX_DEPTH_M, convert_rgb_to_intensity=False)
+                for frame in frames]
+            extrinsics = [np.linalg.inv(poses[frame]) for frame in frames]
+            corners = np.concatenate([np.asarray(o3d.geometry.PointCloud.create_from_rgbd_image(image, camera, extrinsic)
+                                                 .get_axis_aligned_bounding_box().get_box_points())
+                                      for image, extrinsic in zip(images, extrinsics)])
+            origin = corners.min(axis=0) - TSDF_TRUNCATION_M
+            length = float((corners.max(axis=0) - origin).max()) + TSDF_TRUNCATION_M
+            volume = o3d.pipelines.integration.UniformTSDFVolume(
+                length=length, resolution=int(np.ceil(length / TSDF_VOXEL_M)), sdf_trunc=TSDF_TRUNCATION_M,
+                color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=origin)
+            for image, extrinsic in zip(images, extrinsics):
+                volume.integrate(image, camera, extrinsic)
+            world = np.asarray(volume.extract_point_cloud().points)
+            anchor = poses[frames[0]]
+            fragments.append(("".join(map(str, frames)), transform_points(world, np.linalg.inv(anchor)), anchor))
+    return fragments
+
+
+def load_pairs(shared_data: Path, groups: tuple[str, ...]) -> list[RealPair]:
+    """The real pairs of the chosen ``groups`` under ``shared_data`` (``../shared/data``)."""
+    from dbenet_core.datasets.kitti import KittiSequence
+    from dbenet_core.io import read_points, read_transform
+
+    shared_data = Path(shared_data)
+    pairs: list[RealPair] = []
+    if "3dmatch" in groups:
+        for folder, source, target, truth in THREEDMATCH_PAIRS:
+            root = shared_data / "3dmatch" / folder
+            pairs.append(RealPair("3dmatch", folder, read_points(root / source)[:, :3],
+                                  read_points(root / target)[:, :3], read_transform(root / truth)))
+    if "kinect" in groups:
+        fragments = kinect_fragments(shared_data / "train" / "slambook2_ch5_kinect")
+        for (name0, points0, pose0), (name1, points1, pose1) in zip(fragments[::2], fragments[1::2]):
+            pairs.append(RealPair("kinect", f"{name1}->{name0}", points1, points0, np.linalg.inv(pose0) @ pose1))
+    if "kitti" in groups:
+        root = shared_data / "kitti" / "seq00_000000_000001"
+        pairs.append(RealPair("kitti", "seq00_000001->000000", read_points(root / "000001.bin")[:, :3],
+                              read_points(root / "000000.bin")[:, :3], read_transform(root / "T_velo1_to_velo0_icp.txt")))
+    if "hilti" in groups:
+        folder = shared_data / "train" / "hilti_os0"
+        sequence = KittiSequence.from_dir(folder, folder / "poses.txt")
+        poses = sequence.poses_velo
+        for gap in HILTI_GAPS:
+            for target in HILTI_TEST_FRAMES[::HILTI_TARGET_STRIDE]:
+                source = target + gap
+                if source in HILTI_TEST_FRAMES:
+                    pairs.append(RealPair("hilti", f"{source:02d}->{target:02d}", sequence.scan(source)[:, :3],
+                                          sequence.scan(target)[:, :3], np.linalg.inv(poses[target]) @ poses[source]))
+    return pairs
+
+
+def random_pose(setting: str, source: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A 4 x 4 re-posing of ``source``: any rotation about its centroid (indoor), or a yaw about the
+    sensor origin and a horizontal shift of up to ``LIDAR_MAX_SHIFT_M`` metres (outdoor)."""
+    T = np.eye(4)
+    if setting == "indoor":
+        centre = source.mean(axis=0)
+        T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        T[:3, 3] = centre - T[:3, :3] @ centre
+    else:
+        T[:3, :3] = Rotation.from_euler("z", rng.uniform(0.0, 360.0), degrees=True).as_matrix()
+        heading = rng.uniform(0.0, 2.0 * np.pi)
+        T[:2, 3] = rng.uniform(0.0, LIDAR_MAX_SHIFT_M) * np.array([np.cos(heading), np.sin(heading)])
+    return T
+
+
+def _inlier_ratio(result, T_target_source: np.ndarray, distance: float) -> float:
+    source_matched, target_matched = result.matched_points()
+    if len(source_matched) == 0:
+        return 0.0
+    residual = np.linalg.norm(transform_points(source_matched, T_target_source) - target_matched, axis=1)
+    return float(np.mean(residual < distance))
+
+
+def run_trials(pairs: list[RealPair], descriptors: dict[str, dict[str, RegistrationConfig]], poses: int,
+               seed: int = 0, progress: bool = True) -> list[Trial]:
+    """Register every pair at its recorded pose (pose 0) and at ``poses`` random ones with each
+    descriptor (label -> {setting: config}); the target is described once per pair and descriptor."""
+    from dbenet_core.registration import compute_features, register_features
+
+    trials = []
+    bar = tqdm(total=len(pairs) * (poses + 1) * len(descriptors), desc="yardstick", unit="reg", disable=not progress)
+    for pair_index, pair in enumerate(pairs):
+        setting = GROUP_SETTING[pair.group]
+        max_rotation, max_translation = SUCCESS_LIMITS[setting]
+        for label, configs in descriptors.items():
+            config = configs[setting]
+            began = time.perf_counter()
+            target_features = compute_features(pair.target, config, "target")
+            target_seconds = time.perf_counter() - began
+            for pose in range(poses + 1):
+                rng = np.random.default_rng([seed, pair_index, pose])
+                T_moved = np.eye(4) if pose == 0 else random_pose(setting, pair.source, rng)
+                truth = pair.T_target_source @ np.linalg.inv(T_moved)
+                began = time.perf_counter()
+                source_features = compute_features(transform_points(pair.source, T_moved), config, "source")
+                result = register_features(source_features, target_features, config)
+                seconds = time.perf_counter() - began + target_seconds
+                rotation_error, translation_error = transform_errors(result.transformation, truth)
+                trials.append(Trial(
+                    pair.group, pair.name, pose, label, bool(result.accepted),
+                    rotation_error < max_rotation and translation_error < max_translation,
+                    rotation_error < PRECISE_LIMITS[0] and translation_error < PRECISE_LIMITS[1],
+                    _inlier_ratio(result, truth, INLIER_DISTANCE[setting]), rotation_error, translation_error, seconds))
+                bar.update()
+    bar.close()
+    return trials
+
+
+def _figures(trials: list[Trial]) -> dict[str, float]:
+    successful = [t for t in trials if t.success] or trials
+    return {"trials": len(trials),
+            "success": float(np.mean([t.success for t in trials])),
+            "precise": float(np.mean([t.precise for t in trials])),
+            "accepted": float(np.mean([t.accepted for t in trials])),
+            "inlier_ratio": float(np.mean([t.inlier_ratio for t in trials])),
+            "median_rotation_error_deg": float(np.median([t.rotation_error_deg for t in successful])),
+            "median_translation_error_m": float(np.median([t.translation_error_m for t in successful])),
+            "median_seconds": float(np.median([t.seconds for t in trials]))}
+
+
+def summarise(trials: list[Trial]) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+    """group -> descriptor -> {"random": figures at the random poses, "unmoved": at the recorded pose}."""
+    summary: dict = {}
+    for group in dict.fromkeys(t.group for t in trials):
+        for descriptor in dict.fromkeys(t.descriptor for t in trials):
+            rows = [t for t in trials if t.group == group and t.descriptor == descriptor]
+            summary.setdefault(group, {})[descriptor] = {
+                "random": _figures([t for t in rows if t.pose > 0] or rows),
+                "unmoved": _figures([t for t in rows if t.pose == 0])}
+    return summary
+
+
+def render_markdown(summary: dict, reference: str = "fpfh") -> str:
+    """The yardstick's table: per group and descriptor, random-pose figures, the unmoved success,
+    and the success and inlier-ratio ratios against ``reference``."""
+    lines = ["| group | descriptor | success (random) | success (unmoved) | precise | accepted | inlier ratio "
+             "| median RE deg / TE m | median s | success / IR vs " + reference + " |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for group, rows in summary.items():
+        base = rows.get(reference, {}).get("random")
+        for descriptor, figures in rows.items():
+            moved, unmoved = figures["random"], figures["unmoved"]
+            ratio = "" if base is None or descriptor == reference else (
+                f"{_ratio(moved['success'], base['success'])} / {_ratio(moved['inlier_ratio'], base['inlier_ratio'])}")
+            lines.append(
+                f"| {group} | {descriptor} | {moved['success']:.2f} ({moved['trials']}) | {unmoved['success']:.2f} "
+                f"({unmoved['trials']}) | {moved['precise']:.2f} | {moved['accepted']:.2f} | {moved['inlier_ratio']:.3f} "
+                f"| {moved['median_rotation_error_deg']:.2f} / {moved['median_translation_error_m']:.3f} "
+                f"| {moved['median_seconds']:.2f} | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def _ratio(value: float, reference: float) -> str:
+    return f"{value / reference:.2f}x" if reference > 0 else ("=" if value == 0 else "inf")
+
+
+def descriptor_configs(models: dict[str, str | None], threads: int | None = None) -> dict[str, dict[str, RegistrationConfig]]:
+    """label -> {setting: preset config}: ``dbenet`` with the shipped model of each preset unless a
+    checkpoint is given (``models['indoor' | 'outdoor']``), and ``fpfh``."""
+    configs: dict[str, dict[str, RegistrationConfig]] = {"dbenet": {}, "fpfh": {}}
+    for setting in ("indoor", "outdoor"):
+        base = preset(setting)
+        configs["dbenet"][setting] = base.replace(descriptor=DescriptorConfig(
+            name="dbenet", model=models.get(setting) or base.descriptor.model, threads=threads))
+        configs["fpfh"][setting] = base.replace(descriptor=DescriptorConfig(name="fpfh", threads=threads))
+    return configs
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``dbenet eval real``."""
+    parser.add_argument("--shared-data", type=Path, default=Path("../shared/data"), help="the real data folder")
+    parser.add_argument("--groups", nargs="+", choices=sorted(GROUP_SETTING), default=list(GROUP_SETTING))
+    parser.add_argument("--poses", type=int, default=10, help="random poses per pair, besides the recorded one")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--indoor-model", help="checkpoint for the indoor groups (default: the shipped 'indoor')")
+    parser.add_argument("--outdoor-model", help="checkpoint for the LiDAR groups (default: the shipped 'outdoor')")
+    parser.add_argument("--descriptors", nargs="+", choices=("dbenet", "fpfh"), default=["dbenet", "fpfh"])
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    parser.add_argument("--out", type=Path, help="folder for yardstick.json and yardstick.md")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Run the yardstick from parsed options; print the table, write JSON + Markdown to ``--out``."""
+    if not (args.shared_data / "3dmatch").is_dir():
+        from dbenet_core.io import PointCloudIOError
+
+        raise PointCloudIOError(f"{args.shared_data} holds no real data (no 3dmatch/ folder): pass --shared-data")
+    set_torch_threads(args.threads)  # once, here: the library leaves torch's process-wide setting alone
+    configs = descriptor_configs({"indoor": args.indoor_model, "outdoor": args.outdoor_model}, args.threads)
+    configs = {label: configs[label] for label in args.descriptors}
+    pairs = load_pairs(args.shared_data, tuple(args.groups))
+    trials = run_trials(pairs, configs, args.poses, args.seed, not args.quiet)
+    summary = summarise(trials)
+    report = {"poses": args.poses, "seed": args.seed, "groups": args.groups,
+              "models": {"indoor": args.indoor_model or "indoor", "outdoor": args.outdoor_model or "outdoor"},
+              "summary": summary, "trials": [asdict(t) for t in trials]}
+    table = render_markdown(summary)
+    print(table)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "yardstick.json").write_text(json.dumps(report, indent=1))
+        (args.out / "yardstick.md").write_text(table)
+    return report

@@ -121,12 +121,15 @@ class RansacConfig:
 
 @dataclass
 class RefineConfig:
-    """Optional ICP refinement after RANSAC; ``distance_factor`` x voxel in metres."""
+    """Optional ICP refinement after RANSAC; ``distance_factor`` x voxel in metres. Target normals
+    from at most ``normal_max_nn`` neighbours within ``normal_radius_factor`` x voxel (Open3D's
+    usual 30: enough for a stable plane fit, bounded cost in dense clouds)."""
 
     method: RefineMethod = "none"
     distance_factor: float = 1.0
     max_iterations: int = 30
     normal_radius_factor: float = 2.0
+    normal_max_nn: int = 30
 
 
 @dataclass

@@ -17,7 +17,13 @@ from dbenet_core.config import RegistrationConfig
 from dbenet_core.geometry import estimate_normals, invert_transform, motion_magnitude, skew, to_open3d, transform_points
 
 MIN_SIGMA = 1e-3
+"""Metres: the smallest residual RMSE a covariance assumes (a perfect fit does not mean no uncertainty)."""
 UNKNOWN_VARIANCE = 1e6
+"""m^2 / rad^2: the variance of a direction nothing constrains (fewer than 3 points, or degenerate)."""
+RIDGE_FACTOR = 1e-9
+"""Ridge added to an information matrix before inversion, relative to its trace: small enough to
+leave a constrained direction alone, large enough that a degenerate one inverts (to a huge,
+then capped, variance) instead of failing."""
 
 
 @dataclass
@@ -70,7 +76,7 @@ def refine_point_to_plane(
     registration = o3d.pipelines.registration
     distance = config.refine_distance
     source_cloud, target_cloud = to_open3d(source_points), to_open3d(target_points)
-    estimate_normals(target_cloud, config.refine.normal_radius_factor * config.voxel_size, 30)
+    estimate_normals(target_cloud, config.refine.normal_radius_factor * config.voxel_size, config.refine.normal_max_nn)
     criteria = registration.ICPConvergenceCriteria(max_iteration=config.refine.max_iterations)
     runs = [
         registration.registration_icp(
@@ -113,7 +119,7 @@ def covariance_from_information(information: np.ndarray, inlier_rmse: float, num
     capped at ``UNKNOWN_VARIANCE`` along the covariance's principal axes, so it stays positive definite."""
     if num_points < 3:
         return UNKNOWN_VARIANCE * np.eye(6)
-    ridge = 1e-9 * max(float(np.trace(information)), 1.0) * np.eye(6)
+    ridge = RIDGE_FACTOR * max(float(np.trace(information)), 1.0) * np.eye(6)
     covariance = max(inlier_rmse, MIN_SIGMA) ** 2 * np.linalg.inv(information + ridge)
     variances, axes = np.linalg.eigh((covariance + covariance.T) / 2.0)
     return (axes * np.clip(variances, MIN_SIGMA**4, UNKNOWN_VARIANCE)) @ axes.T

@@ -40,7 +40,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from itertools import chain
+from itertools import chain, count
 from pathlib import Path
 from typing import Any
 
@@ -204,7 +204,7 @@ def replay(
     try:
         with BagWriter(out_dir / "bag") as writer:
             sequential = SequentialStep.offline(config, odometry, output_options, writer.typestore)
-            selected_indices = range(*slice(start, end, every).indices(10**12))
+            selected_indices = count(start or 0, every)  # the bag index of each selected cloud
             progress = tqdm(zip(selected_indices, chain([first], clouds)), total=len(selected), desc="replay", unit="scan")
             try:
                 for index, cloud in progress:

@@ -48,6 +48,8 @@ from dbenet_core.training.metrics_log import MetricsLog
 DatasetKind = Literal["threedmatch", "kitti", "bag"]
 PresetName = Literal["indoor", "outdoor"]
 InitKind = Literal["imfnet", "fcgf", "own"]
+SEED_STRIDE = 1_000_003
+"""Seed of step ``s`` of run seed ``r``: ``r * SEED_STRIDE + s``, distinct for every run and step below a million."""
 STATE_FILE = "training_state.pt"
 CHECKPOINT_FILE = "checkpoint.safetensors"
 FINAL_FILE = "model.safetensors"
@@ -274,7 +276,7 @@ def _batch_loss(model, teacher, pairs: list[TrainingPair], config: TrainConfig, 
     clouds = [cloud for pair in pairs for cloud in (pair.points0, pair.points1)]
     batch = prepare_batch(clouds, _unwrap(model).config).to(config.device)
     output = model(batch)
-    generator = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
+    generator = torch.Generator().manual_seed(config.seed * SEED_STRIDE + step)
     positive, negative = contrastive_terms(output, pairs, config.positive_radius_factor * voxel_size, config.loss,
                                            generator)
     distillation = positive.new_zeros(())

@@ -408,9 +408,9 @@ class RegisterNode(Node):
             self.get_logger().warning(f"stamp {scan.stamp_ns}: {text}")
 
 
-def stop_on_signals(stop: threading.Event) -> None:
+def stop_on_signals(stop: threading.Event) -> dict[int, Any]:
     """Set ``stop`` on the first SIGINT / SIGTERM; a second one acts as if no handler were set
-    (KeyboardInterrupt / termination), for a shutdown that hangs."""
+    (KeyboardInterrupt / termination), for a shutdown that hangs. Returns the handlers replaced."""
     previous = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
 
     def request_stop(number: int, frame: Any) -> None:
@@ -420,6 +420,7 @@ def stop_on_signals(stop: threading.Event) -> None:
 
     for number in previous:
         signal.signal(number, request_stop)
+    return previous
 
 
 def main(args: list[str] | None = None) -> int:
@@ -441,7 +442,7 @@ def main(args: list[str] | None = None) -> int:
     if profile is not None:
         logger.info(f"Fast DDS profile for large data: {profile}")
     stop = threading.Event()
-    stop_on_signals(stop)
+    handlers = stop_on_signals(stop)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
@@ -454,6 +455,8 @@ def main(args: list[str] | None = None) -> int:
         node.destroy_node()
         logger.info("stopped")
         rclpy.try_shutdown()
+        for number, handler in handlers.items():
+            signal.signal(number, handler)
     return 0
 
 

@@ -10,6 +10,7 @@ import math  # noqa: E402
 import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from xml.etree import ElementTree  # noqa: E402
@@ -34,7 +35,7 @@ from dbenet_core.odometry import OdometryStep  # noqa: E402
 from dbenet_ros.outputs import ODOMETRY, OutputBuilder, OutputOptions, twist_of  # noqa: E402
 from dbenet_ros.params import PARAMETERS, ParameterError, node_parameters, parameter_defaults, parameter_values  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
-from dbenet_ros.register_node import PROFILE_VARIABLES, RegisterNode, use_large_data_profile  # noqa: E402
+from dbenet_ros.register_node import PROFILE_VARIABLES, RegisterNode, main, use_large_data_profile  # noqa: E402
 from msg_tools.messages import stamp_ns_of  # noqa: E402
 from msg_tools.pointcloud2 import encode_pointcloud2  # noqa: E402
 from msg_tools.poses import pose_msg_to_matrix  # noqa: E402
@@ -487,36 +488,44 @@ def test_the_odometry_covariance_follows_the_extrinsic_by_the_adjoint() -> None:
     assert np.linalg.norm(got - covariance) > 0.5 * np.linalg.norm(expected), "the lever arm changes the covariance"
 
 
-def test_sigint_stops_in_order_the_frame_in_progress_is_published(drive) -> None:
-    """A SIGINT while a scan registers (RANSAC held to its 1.5 s budget): the node stops taking
-    input, waits for the worker to publish that scan's outputs, then exits 0 with no error."""
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=DOMAIN_ID + 2)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "dbenet_ros.register_node", "--ros-args", "-p", "descriptor:=fpfh",
-         "-p", "voxel_size:=0.5", "-p", "tracking:=learned", "-p", "ransac_confidence:=1.0",
-         "-p", "ransac_max_iterations:=100000000", "-p", "ransac_time_budget:=1.5", "-p", "refine:=none"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-        env={**os.environ, "ROS_DOMAIN_ID": str(DOMAIN_ID + 2)})
+def test_sigterm_stops_in_order_the_frame_in_progress_is_published(context, drive, monkeypatch, capfd) -> None:
+    """``main()`` (this process, its real signal handling) gets a SIGTERM (what launch, systemd and
+    docker send) while a scan registers (RANSAC held to its 1.5 s budget): it stops taking input,
+    waits for the worker to publish that scan's outputs, then returns 0 with no error. (rclpy's own
+    SIGTERM handler shuts the context down at once, under the worker.)"""
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN_ID))
+    for name in PROFILE_VARIABLES:
+        monkeypatch.delenv(name, raising=False)  # main() sets them; undone after the test
     probe = Probe(context, ReliabilityPolicy.RELIABLE)
     first, second = stamp_of(drive, 0), stamp_of(drive, 1)
-    try:
-        with BackgroundSpinner([probe.node], context=context):
-            assert wait_until(lambda: probe.publishers["points"].get_subscription_count() > 0, 60.0)
-            assert wait_until(lambda: probe.recorder.subscriptions[list(OUTPUTS).index("/diagnostics")]
-                              .get_publisher_count() > 0, 10.0)
-            probe.publish("points", drive.scans[0], first)
-            probe.wait_status(first)  # warm: the next scan arrives at once and registers for 1.5 s
-            probe.publish("points", drive.scans[1], second)
-            time.sleep(0.5)
-            process.send_signal(signal.SIGINT)
-            output, _ = process.communicate(timeout=30)
-            assert wait_until(lambda: probe.status_for(second) is not None, 5.0), output
-    finally:
-        if process.poll() is None:
-            process.kill()
-        probe.node.destroy_node()
-        rclpy.shutdown(context=context)
-    assert process.returncode == 0, output
-    assert "Traceback" not in output and "ERROR" not in output and "stopped" in output, output
+    outcome: dict[str, object] = {}
+
+    def feed_then_interrupt() -> None:
+        try:
+            with BackgroundSpinner([probe.node], context=context):
+                assert wait_until(lambda: probe.publishers["points"].get_subscription_count() > 0, 30.0)
+                assert wait_until(lambda: probe.recorder.subscriptions[list(OUTPUTS).index("/diagnostics")]
+                                  .get_publisher_count() > 0, 10.0)
+                probe.publish("points", drive.scans[0], first)
+                probe.wait_status(first)
+                probe.publish("points", drive.scans[1], second)
+                time.sleep(0.5)  # the worker is in RANSAC now
+                os.kill(os.getpid(), signal.SIGTERM)
+                outcome["published"] = wait_until(lambda: probe.status_for(second) is not None, 10.0)
+        except BaseException as err:  # noqa: BLE001 - reported below; main() must not wait forever
+            outcome["error"] = err
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    feeder = threading.Thread(target=feed_then_interrupt)
+    feeder.start()
+    code = main(["--ros-args", "-p", "descriptor:=fpfh", "-p", "voxel_size:=0.5", "-p", "tracking:=learned",
+                 "-p", "ransac_confidence:=1.0", "-p", "ransac_max_iterations:=100000000",
+                 "-p", "ransac_time_budget:=1.5", "-p", "refine:=none"])
+    feeder.join(30.0)
+    probe.node.destroy_node()
+    output = capfd.readouterr()
+    output = output.out + output.err
+    assert "error" not in outcome, outcome.get("error")
+    assert code == 0 and outcome["published"], output
+    assert "ERROR" not in output and "stopped" in output, output
     assert level_of(probe.status_for(second)) == 0, probe.status_for(second).message

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -16,8 +17,8 @@ import pytest
 
 from bag_helpers import write_drive_bag
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
-from dbenet_ros import replay as replay_module
 from dbenet_ros.replay import main as replay_main
+from dbenet_ros.sequential import SequentialStep
 from msg_tools.bags import BagWriter, iter_messages
 from msg_tools.kitti2bag import POINTCLOUD_TOPIC, POSE_TOPIC, convert
 from msg_tools.poses import pose_msg_to_matrix, tf_message, transform_stamped
@@ -37,13 +38,13 @@ def assert_outputs_written(out: Path, poses: int) -> dict:
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_a_bag_cut_short_is_replayed_up_to_the_cut_and_the_loss_reported(tmp_path: Path, storage: str, capsys) -> None:
     bag = tmp_path / "bag"
-    write_drive_bag(bag, 5, storage=storage)
+    write_drive_bag(bag, 4, storage=storage)
     (file,) = (child for child in bag.iterdir() if child.suffix in (".mcap", ".db3"))
-    os.truncate(file, int(file.stat().st_size * 0.7))
+    os.truncate(file, int(file.stat().st_size * 0.6))
     out = tmp_path / "out"
     assert replay_main([str(bag), "--out", str(out), *FAST]) == 0
-    metrics = assert_outputs_written(out, poses=3)
-    assert metrics["counts"]["frames"] == 3 and metrics["bag_damage"]["skipped"] == 2
+    metrics = assert_outputs_written(out, poses=2)
+    assert metrics["counts"]["frames"] == 2 and metrics["bag_damage"]["skipped"] == 2
     captured = capsys.readouterr()
     assert "2 lost to bag damage" in captured.out and "replay: warning:" in captured.err
 
@@ -84,26 +85,48 @@ def test_a_programming_error_surfaces_with_its_traceback_after_the_outputs_are_w
     """Issue 16 item 11: only the InputError family is a refused cloud; a bug (injected here) propagates."""
     bag, out = tmp_path / "bag", tmp_path / "out"
     write_drive_bag(bag, 3)
-    register_frame = replay_module.Odometry.register_frame
+    process = SequentialStep.process
     calls = []
 
     def buggy(self, *args, **kwargs):
         calls.append(1)
         if len(calls) == 2:
             raise ZeroDivisionError("a bug")
-        return register_frame(self, *args, **kwargs)
+        return process(self, *args, **kwargs)
 
-    monkeypatch.setattr(replay_module.Odometry, "register_frame", buggy)
+    monkeypatch.setattr(SequentialStep, "process", buggy)
     with pytest.raises(ZeroDivisionError, match="a bug"):
         replay_main([str(bag), "--out", str(out), *FAST])
     metrics = assert_outputs_written(out, poses=1)
     assert metrics["counts"]["frames"] == 2 and metrics["counts"]["refused"] == 0
 
 
-@pytest.mark.parametrize(("number", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
-def test_a_signal_mid_run_closes_the_bag_and_writes_the_outputs(tmp_path: Path, number: int, code: int) -> None:
-    bag, out = tmp_path / "bag", tmp_path / "out"
+@pytest.fixture(scope="module")
+def ten_scan_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bag = tmp_path_factory.mktemp("ten_scans") / "bag"
     write_drive_bag(bag, 10)
+    return bag
+
+
+def test_ctrl_c_mid_run_stops_after_the_cloud_in_progress_and_writes_the_outputs(ten_scan_bag: Path, tmp_path: Path,
+                                                                                 capsys) -> None:
+    out = tmp_path / "out"
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        assert replay_main([str(ten_scan_bag), "--out", str(out), *FAST]) == 130
+    finally:
+        timer.cancel()
+    assert "stopped: interrupted" in capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 1 <= metrics["counts"]["frames"] < 10 and metrics["stopped"].startswith("interrupted")
+    assert_outputs_written(out, poses=len(np.loadtxt(out / "trajectory_tum.txt", ndmin=2)))
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, "the handler is restored"
+
+
+def test_sigterm_mid_run_closes_the_bag_and_writes_the_outputs_without_a_traceback(ten_scan_bag: Path,
+                                                                                   tmp_path: Path) -> None:
+    bag, out, number, code = ten_scan_bag, tmp_path / "out", signal.SIGTERM, 143
     process = subprocess.Popen([sys.executable, "-m", "dbenet_ros.replay", str(bag), "--out", str(out), *FAST],
                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
@@ -126,7 +149,7 @@ def kitti_bag_with_tf(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, P
     same clouds with the truth only in /tf (world -> base_link) and /tf_static (base_link -> velo_link),
     as the ROS 1 KITTI converters write it (Jazzy typestore, tf2_msgs)."""
     root = tmp_path_factory.mktemp("kitti_tf")
-    sequence = write_kitti_sequence(generate_drive(num_scans=4, seed=5), root)
+    sequence = write_kitti_sequence(generate_drive(num_scans=3, seed=5), root)
     kitti = root / "kitti"
     convert(sequence, kitti)
     T_base_velo = np.eye(4)

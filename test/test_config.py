@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dbenet_core.config import INDOOR_MAX_EXTENT, ConfigError, choose_preset, preset
+from dbenet_core.config import INDOOR_MAX_EXTENT, ConfigError, RegistrationConfig, choose_preset, preset
 from dbenet_core.errors import InputError
 from dbenet_core.io import read_points
 
@@ -33,3 +33,11 @@ def test_auto_preset_reads_sparse_small_clouds_as_outdoor_and_ignores_stray_poin
 def test_configuration_errors_are_input_errors():
     with pytest.raises(InputError, match="unknown preset"):
         preset("underwater")
+
+
+@pytest.mark.parametrize("section, values", [("match", {"num_keypoints": 0}), ("match", {"num_keypoints": -5}),
+                                             ("descriptor", {"threads": 0}), ("descriptor", {"threads": "2"})])
+def test_counts_in_the_configuration_are_none_or_positive(section, values):
+    """0 means "all" / "torch's default" only as a node parameter; in the configuration it is an error."""
+    with pytest.raises(ValueError, match="at least 1"):
+        RegistrationConfig.from_dict({section: values})

@@ -1,0 +1,51 @@
+"""dbenet_core.geometry: transforms, quaternions, range crop, voxel grid, motion scaling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dbenet_core.geometry import (
+    crop_range,
+    invert_transform,
+    make_transform,
+    rotation_angle_deg,
+    rotation_to_quaternion,
+    scale_motion,
+    transform_errors,
+    transform_points,
+    voxel_downsample,
+)
+
+from terrain import KNOWN_MOTION
+
+
+def test_rotation_to_quaternion_has_non_negative_w_and_round_trips():
+    for rotvec in ([0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [0.0, 0.0, np.pi - 1e-3], [2.0, 1.0, -1.5]):
+        rotation = Rotation.from_rotvec(rotvec).as_matrix()
+        quaternion = rotation_to_quaternion(rotation)
+        assert quaternion[3] >= 0.0 and np.linalg.norm(quaternion) == pytest.approx(1.0)
+        np.testing.assert_allclose(Rotation.from_quat(quaternion).as_matrix(), rotation, atol=1e-12)
+
+
+def test_geometry_helpers():
+    points = np.array([[1.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, 0.0, 50.0]])
+    moved = transform_points(points, KNOWN_MOTION)
+    np.testing.assert_allclose(transform_points(moved, invert_transform(KNOWN_MOTION)), points, atol=1e-12)
+    np.testing.assert_allclose(invert_transform(KNOWN_MOTION) @ KNOWN_MOTION, np.eye(4), atol=1e-12)
+    assert crop_range(points, 2.0, 10.0).tolist() == [[0.0, 5.0, 0.0]]
+    grid = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.31, 0.0, 0.0]])
+    assert len(voxel_downsample(grid, 0.1).points) == 2
+    rotation_error, translation_error = transform_errors(KNOWN_MOTION, np.eye(4))
+    assert rotation_error == pytest.approx(np.degrees(Rotation.from_matrix(KNOWN_MOTION[:3, :3]).magnitude()))
+    assert translation_error == pytest.approx(np.linalg.norm([0.4, -0.2, 0.1]))
+
+
+def test_scale_motion_extrapolates_a_constant_velocity():
+    step = make_transform(Rotation.from_euler("z", 3.0, degrees=True).as_matrix(), [0.15, 0.0, 0.0])
+    np.testing.assert_allclose(scale_motion(step, 0.0), np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(scale_motion(step, 1.0), step, atol=1e-12)
+    doubled = scale_motion(step, 2.0)
+    assert rotation_angle_deg(doubled[:3, :3]) == pytest.approx(6.0)
+    np.testing.assert_allclose(doubled[:3, 3], [0.3, 0.0, 0.0])

@@ -7,9 +7,9 @@ consistent; the ``*_distance`` properties of :class:`RegistrationConfig` return 
 Presets (../shared/DESIGN.md section 3):
 - ``indoor``: 3DMatch-like depth fragments, voxel 0.025 m, RANSAC distance 1.5 x voxel, ransac_n 3.
 - ``outdoor``: KITTI-like LiDAR scans, voxel 0.3 m, RANSAC distance 1.0 x voxel, ransac_n 4,
-  point-to-plane ICP refinement on: on a 20-scan synthetic drive with the shipped outdoor model,
-  sequential odometry drifted to ATE 4.85 m without it (RANSAC on 0.3 m voxels under-estimates the
-  motion by about half) and reached ATE 0.005 m with it.
+  point-to-plane ICP refinement on (RANSAC on 0.3 m voxels under-estimates a motion).
+
+The measurements behind these values are in docs/PRESETS.md.
 """
 
 from __future__ import annotations
@@ -80,12 +80,8 @@ class MatchConfig:
     """Feature matching: mutual nearest neighbours between ``num_keypoints`` keypoints sampled at
     random (seeded) on each side; ``None`` matches every keypoint.
 
-    5000 is the 3DMatch protocol's sample. Matching cost grows with the product of the two counts
-    (20k x 20k keypoints of a KITTI scan pair: about 1 s on 2 cores; 5000 x 5000: about 0.1 s). On
-    the 40-scan synthetic drive (outdoor preset, ICP refinement) 5000 gave the same ATE as all
-    keypoints for DBENet and FPFH (0.0108 / 0.0063 m); on the KITTI pair both still register to
-    0.03 deg / 4 mm. Without refinement, fewer matches mean fewer RANSAC inliers (KITTI pair:
-    about 280 instead of 2537).
+    5000 is the 3DMatch protocol's sample. Matching cost grows with the product of the two counts;
+    fewer matches mean fewer RANSAC inliers (docs/PRESETS.md has the figures).
     """
 
     mutual: bool = True
@@ -139,8 +135,7 @@ class GateConfig:
     ``max_inlier_rmse_factor`` x voxel is the largest accepted inlier RMSE in metres. It only
     rejects anything when it is below the inlier distance the RMSE is measured at (RANSAC or ICP
     distance): residuals of a wrong alignment spread evenly over that ball give an RMSE of about
-    0.77 of the distance, a correct one about half (measured with FPFH on the shared real pairs:
-    0.73 voxel indoor at distance 1.5 voxel, 0.49 voxel on KITTI at distance 1.0 voxel).
+    0.77 of the distance, a correct one about half (docs/PRESETS.md).
     ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
     motion (sequential mode) or to identity when no prior is given.
     """
@@ -270,11 +265,8 @@ class RegistrationConfig:
 def indoor() -> RegistrationConfig:
     """Preset for 3DMatch-like indoor fragments (voxel 0.025 m).
 
-    10000 keypoints per fragment. With the first indoor model (RANSAC inlier ratios below 1 %),
-    5000 lowered the successes over seeds 0-9 on the two shared 3DMatch pairs from 9 / 20 (every
-    keypoint) to 6 / 20, and 10000 kept 9 / 20. With the retrained one (docs/MODELS.md), over seeds
-    0-19, 5000 and 10000 both succeed 36 / 40 times, but only 10000 gets estimates past the
-    30-inlier gate (7 / 40 against 0 / 40).
+    10000 keypoints per fragment: with 5000, fewer estimates pass the 30-inlier gate on real
+    3DMatch pairs (docs/PRESETS.md).
     """
     return RegistrationConfig(
         voxel=VoxelConfig(voxel_size=0.025),

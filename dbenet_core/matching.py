@@ -5,8 +5,7 @@ Nearest neighbours are exact (Euclidean, brute force) and computed with blocked 
 PyTorch: ``|a - b|^2 = |a|^2 - 2 a.b + |b|^2``, one block of query rows at a time, so the distance
 matrix never exists whole and both directions of the mutual test come out of the same products.
 A k-d tree is no help here: in 32 or 33 dimensions it degenerates towards brute force with a much
-worse constant (scipy's cKDTree took 5.7 to 11.7 s for 20k x 20k 32-d descriptors on 2 cores, the
-blocked products about 1 s; ``bench/matching.py`` measures both).
+worse constant (``bench/matching.py`` measures both: docs/benchmarks/matching.md).
 
 Precision: the expansion loses ``|a|^2 * 2^-24`` of float32 to cancellation, harmless for unit-norm
 descriptors (the network's: disagreements with a k-d tree only on ties within 1e-5) but not for

@@ -2,10 +2,9 @@
 
 Every transform is ``T_target_source`` (maps source points into the target frame), metres.
 
-Hypotheses are drawn, checked and scored thousands at a time; on the shared real pairs this was
-1.8-4.9x faster than Open3D's ``registration_ransac_based_on_correspondence`` with the same
-checkers and criteria, with the same inlier counts and as many successes over 40 seeds
-(``bench/registration.py``, docs/benchmarks/registration.md). Determinism: the samples come from one seeded
+Hypotheses are drawn, checked and scored thousands at a time, with the checkers and criteria of
+Open3D's ``registration_ransac_based_on_correspondence`` (``bench/registration.py`` compares the
+two on the same matches: docs/benchmarks/registration.md). Determinism: the samples come from one seeded
 ``torch.Generator`` in a fixed batch schedule, so a seed gives the same transform on any number
 of threads (Open3D's OpenMP threads draw from one shared generator, so its result can depend on
 scheduling); only ``time_budget_s`` can end a run at a machine-dependent point.

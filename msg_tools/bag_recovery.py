@@ -1,4 +1,4 @@
-"""Reading what can be read from a damaged rosbag2 bag: mcap or sqlite3 files cut short or overwritten.
+"""Reading what can be read from a damaged bag: rosbag2 mcap or sqlite3 files, or ROS 1 bags, cut short or overwritten.
 
 rosbags refuses a whole bag for one damaged byte ("File end magic is invalid", "database disk image
 is malformed"). :class:`RecoveryReader` reads the storage files directly, record by record, and
@@ -11,6 +11,8 @@ keeps every message that is intact:
   message before the cut (of an uncompressed chunk: message by message).
 - **sqlite3**: the message ids are listed without their data, skipping past a damaged table page;
   each message's data is then read on its own, and a row that cannot be read is skipped.
+- **ROS 1** (.bag): the records are scanned from the start without the index at the end
+  (:mod:`msg_tools.rosbag1_recovery`), chunk by chunk.
 
 Messages come in file order (a healthy bag's order for a bag recorded in time order); types come
 from the ROS 2 Jazzy typestore. What was skipped and why is added to a :class:`ReadReport`, with
@@ -30,9 +32,10 @@ import yaml
 from msg_tools.bag_damage import BagDamageError, ReadReport, RecoveredConnection
 from msg_tools.mcap_recovery import McapFile
 from msg_tools.messages import jazzy_typestore
+from msg_tools.rosbag1_recovery import Ros1File
 from msg_tools.sqlite_recovery import SqliteFile
 
-STORAGE_SUFFIXES = (".mcap", ".db3")
+STORES = {".mcap": McapFile, ".db3": SqliteFile, ".bag": Ros1File}
 __all__ = ["BagDamageError", "ReadReport", "RecoveredConnection", "RecoveryReader", "promised_counts", "storage_files"]
 
 
@@ -45,11 +48,12 @@ class RecoveredTopic:
 
 
 def storage_files(path: Path) -> list[Path]:
-    """The mcap / sqlite3 files of a rosbag2 folder (or the file itself); empty for anything else."""
+    """The mcap / sqlite3 files of a rosbag2 folder, or a ROS 1 .bag / mcap / sqlite3 file itself;
+    empty for anything else."""
     if path.is_file():
-        return [path] if path.suffix in STORAGE_SUFFIXES else []
+        return [path] if path.suffix in STORES else []
     if path.is_dir():
-        return sorted(child for child in path.iterdir() if child.suffix in STORAGE_SUFFIXES)
+        return sorted(child for child in path.iterdir() if child.suffix in STORES and child.suffix != ".bag")
     return []
 
 
@@ -73,7 +77,7 @@ class RecoveryReader:
         if not self.files:
             raise BagDamageError(f"{self.path}: no .mcap or .db3 storage file to recover messages from")
         self.typestore = jazzy_typestore()
-        self._stores = [(McapFile if file.suffix == ".mcap" else SqliteFile)(file) for file in self.files]
+        self._stores = [STORES[file.suffix](file) for file in self.files]
         self.connections: list[RecoveredConnection] = []
         counts: Counter[str] = Counter()
         for store in self._stores:
@@ -109,5 +113,8 @@ class RecoveryReader:
             store.close()
 
     def deserialize(self, rawdata: bytes, msgtype: str) -> Any:
-        """Deserialise CDR ``rawdata`` of ``msgtype`` with the Jazzy typestore."""
+        """Deserialise ``rawdata`` of ``msgtype``: ROS 1 bytes with the bag's own definitions, CDR with
+        the Jazzy typestore."""
+        if isinstance(self._stores[0], Ros1File):
+            return self._stores[0].deserialize(rawdata, msgtype)
         return self.typestore.deserialize_cdr(rawdata, msgtype)

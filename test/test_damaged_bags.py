@@ -10,7 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
 
 from bag_helpers import write_drive_bag
 from msg_tools.bags import BagCloud, BagWriter, MalformedCloud, ReadReport, iter_messages, iter_pointclouds
@@ -163,3 +165,41 @@ def test_the_real_sick_clouds_rewritten_as_mcap_and_cut_keep_the_first_clouds(si
     assert len(intact) // 2 < len(read) < len(intact)
     assert_same_clouds(read, intact[: len(read)])
     assert report.skipped == len(intact) - len(read)
+
+
+def test_a_ros1_bag_cut_short_keeps_every_message_before_the_cut(tmp_path: Path) -> None:
+    """A ROS 1 bag (Noetic types, one uncompressed chunk) whose recorder died: no index at the end, the
+    chunk cut in the middle; the messages before the cut are read."""
+    store = get_typestore(Stores.ROS1_NOETIC)
+    xyz = np.random.default_rng(2).normal(size=(2000, 3)).astype(np.float32)
+    path = tmp_path / "drive.bag"
+    writer = Ros1Writer(path)
+    writer.open()
+    connection = writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=store)
+    for index in range(6):
+        cloud = encode_pointcloud2(xyz + index, stamp_ns=(index + 1) * 10**8, frame_id="lidar", flavour=jazzy_typestore())
+        header = store.types["std_msgs/msg/Header"](seq=index, stamp=cloud.header.stamp, frame_id="lidar")
+        fields = [store.types["sensor_msgs/msg/PointField"](name=f.name, offset=f.offset, datatype=f.datatype,
+                                                            count=f.count) for f in cloud.fields]
+        message = store.types["sensor_msgs/msg/PointCloud2"](
+            header=header, height=cloud.height, width=cloud.width, fields=fields, is_bigendian=cloud.is_bigendian,
+            point_step=cloud.point_step, row_step=cloud.row_step, data=cloud.data, is_dense=cloud.is_dense)
+        writer.write(connection, (index + 1) * 10**8, store.serialize_ros1(message, "sensor_msgs/msg/PointCloud2"))
+    writer.close()
+    intact, _ = read_clouds(path)
+    assert len(intact) == 6
+    os.truncate(path, int(path.stat().st_size * 0.6))
+    read, report = read_clouds(path)
+    assert 2 <= len(read) < 6 and report.damaged
+    assert_same_clouds(read, intact[: len(read)])
+    np.testing.assert_array_equal(read[1].cloud.xyz, xyz + 1)
+
+
+def test_the_real_sick_ros1_bag_cut_keeps_the_first_clouds(sick_bags, tmp_path: Path) -> None:
+    _, ros1 = sick_bags
+    intact, _ = read_clouds(ros1, topic="/cloud")
+    cut = tmp_path / "sick.bag"
+    cut.write_bytes(ros1.read_bytes()[: ros1.stat().st_size // 2])
+    read, report = read_clouds(cut, topic="/cloud")
+    assert len(intact) // 4 < len(read) < len(intact) and report.damaged
+    assert_same_clouds(read, intact[: len(read)])

@@ -6,17 +6,18 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.config import GateConfig
+from dbenet_core.config import GateConfig, RefineConfig, RegistrationConfig
 from dbenet_core.estimation import (
     UNKNOWN_VARIANCE,
     check_gates,
     covariance_from_information,
     open3d_to_xyzrpy,
     point_to_point_information,
+    refine_point_to_plane,
 )
 from dbenet_core.geometry import make_transform
 
-from terrain import fpfh_config
+from terrain import KNOWN_MOTION, fpfh_config, terrain_features, terrain_pair  # noqa: F401 (fixtures)
 
 
 def test_point_to_point_information_matches_open3d_in_xyz_rpy_order():
@@ -55,3 +56,13 @@ def test_gates_name_the_failing_gate():
     assert check_gates(50, 0.5, 0.01, turn @ step @ step, None, config) is None, "no prior: no jump gates"
     assert "finite" in check_gates(50, np.nan, 0.01, step, None, config)
     assert "finite" in check_gates(50, 0.5, 0.01, np.full((4, 4), np.nan), None, config)
+
+
+def test_icp_normals_use_the_configured_neighbour_count(terrain_features):
+    """``refine.normal_max_nn`` (was a literal 30 in the ICP) reaches the normal estimation."""
+    source, target = (features.keypoints for features in terrain_features)
+    default = fpfh_config(refine=RefineConfig(method="point_to_plane"))
+    few = fpfh_config(refine=RefineConfig(method="point_to_plane", normal_max_nn=3))
+    assert RegistrationConfig.from_dict({"refine": {"method": "point_to_plane", "normal_max_nn": 3}}).refine == few.refine
+    runs = [refine_point_to_plane(source, target, [KNOWN_MOTION], config) for config in (default, few)]
+    assert not np.allclose(runs[0].information, runs[1].information), "normals from 3 neighbours are other planes"

@@ -53,7 +53,7 @@ def varying_drive():
 
 
 @pytest.mark.parametrize("tracking", ["learned", "hybrid"])
-def test_odometry_composes_varying_steps_into_the_exact_poses(varying_drive, tracking):
+def test_odometry_composes_varying_steps_into_the_exact_poses(varying_drive, tracking, one_torch_thread):
     scans, truth = varying_drive
     config = preset("outdoor").replace(descriptor=DescriptorConfig(name="fpfh", threads=1))
     odometry = Odometry(config, OdometryConfig(tracking=tracking))

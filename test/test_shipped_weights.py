@@ -49,8 +49,9 @@ HILTI_PAIRS = [pair.name for pair in PAIRS if pair.name.startswith("hilti_")]
 
 
 @pytest.fixture(scope="module")
-def figures(shared_data):
-    """The figures of each pair, measured once per module with each cloud described once (about 15 s on 2 cores)."""
+def figures(shared_data, one_torch_thread):
+    """The figures of each pair, measured once per module with each cloud described once (about 15 s
+    on 2 idle cores), with one torch thread (the presets' threads=1; restored afterwards)."""
     cache = FeatureCache(shared_data)
     measured = {}
 

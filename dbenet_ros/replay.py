@@ -200,7 +200,7 @@ def replay(
     in_bag = None if ground_truth_poses is not None else ground_truth_from_bag(
         bag, first.frame_id, ground_truth_topic, ground_truth_frame)
     counts, latencies, stamps, poses, indices = ReplayCounts(), [], [], [], []
-    stopped = None
+    stopped = truth_note = None
     try:
         with BagWriter(out_dir / "bag") as writer:
             sequential = SequentialStep.offline(config, odometry, output_options, writer.typestore)
@@ -249,6 +249,9 @@ def replay(
         else:
             truth = None if in_bag is None else ground_truth_at(trajectory.stamps_ns, in_bag[0])
             truth_source = None if truth is None else in_bag[1]
+            if in_bag is not None and truth is None and len(trajectory):
+                truth_note = (f"{in_bag[1]} has no pose at every cloud stamp (within 1 ms, or between poses at "
+                              "most 0.5 s apart): no ATE / RPE")
         metrics = {
             "bag": str(bag),
             "topic": first.topic,
@@ -257,6 +260,7 @@ def replay(
             "bag_damage": report.to_dict(),
             "latency": latency_figures(latencies),
             "ground_truth": truth_source,
+            "ground_truth_note": truth_note,
             "config": config.to_dict(),
             "odometry": dataclasses.asdict(odometry),
         }
@@ -349,8 +353,9 @@ def main(args: Sequence[str] | None = None) -> int:
             signal.signal(number, handler)
     counts, metrics = result.counts, result.metrics
     damage = metrics["bag_damage"]
-    for note in damage["notes"]:
-        print(f"replay: warning: {note}", file=sys.stderr)
+    for note in [*damage["notes"], metrics["ground_truth_note"]]:
+        if note:
+            print(f"replay: warning: {note}", file=sys.stderr)
     summary = (f"replay: {counts.frames} clouds, {counts.accepted} accepted, {counts.rejected} rejected, "
                f"{counts.refused} refused, {damage['skipped']} lost to bag damage; "
                f"latency p50 {metrics['latency']['p50_ms']:.0f} ms")

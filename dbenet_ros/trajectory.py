@@ -11,8 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.datasets.kitti import write_poses
+from dbenet_core.geometry import scale_motion
 from dbenet_core.metrics import ErrorStatistics, absolute_trajectory_error, relative_pose_error
 from msg_tools.poses import matrix_to_pose
+
+MAX_INTERPOLATION_NS = 500_000_000  # truth poses farther apart than this are not interpolated between
 
 
 @dataclass
@@ -45,18 +48,31 @@ def write_kitti(path: Path | str, trajectory: Trajectory) -> None:
     write_poses(path, trajectory.poses)
 
 
-def ground_truth_at(stamps_ns: np.ndarray, truth: Trajectory, tolerance_ns: int = 1_000_000) -> np.ndarray | None:
-    """Ground-truth poses at ``stamps_ns`` (nearest stamp within ``tolerance_ns``); None when any is missing."""
+def ground_truth_at(stamps_ns: np.ndarray, truth: Trajectory, tolerance_ns: int = 1_000_000,
+                    max_interval_ns: int = MAX_INTERPOLATION_NS) -> np.ndarray | None:
+    """Ground-truth poses at ``stamps_ns``: the truth pose within ``tolerance_ns`` of a stamp, else
+    one interpolated (translation linearly, rotation along its rotation vector) between the truth
+    poses just before and after it when they are at most ``max_interval_ns`` apart (ground truth at
+    another rate or phase than the clouds, as the /tf of the ROS 1 KITTI converters); None when any
+    stamp has neither."""
     if len(truth) == 0:
         return None
-    order = np.argsort(truth.stamps_ns)
-    sorted_stamps = truth.stamps_ns[order]
-    after = np.searchsorted(sorted_stamps, stamps_ns)
-    left, right = np.clip(after - 1, 0, len(order) - 1), np.clip(after, 0, len(order) - 1)
-    nearest = np.where(np.abs(sorted_stamps[left] - stamps_ns) <= np.abs(sorted_stamps[right] - stamps_ns), left, right)
-    if (np.abs(sorted_stamps[nearest] - stamps_ns) > tolerance_ns).any():
-        return None
-    return truth.poses[order[nearest]]
+    order = np.argsort(truth.stamps_ns, kind="stable")
+    sorted_stamps, sorted_poses = truth.stamps_ns[order], truth.poses[order]
+    poses = []
+    for stamp in np.asarray(stamps_ns, dtype=np.int64):
+        after = int(np.searchsorted(sorted_stamps, stamp))
+        near = [i for i in (after - 1, after) if 0 <= i < len(order)]
+        nearest = min(near, key=lambda i: abs(int(sorted_stamps[i]) - int(stamp)))
+        if abs(int(sorted_stamps[nearest]) - int(stamp)) <= tolerance_ns:
+            poses.append(sorted_poses[nearest])
+            continue
+        if len(near) < 2 or int(sorted_stamps[after]) - int(sorted_stamps[after - 1]) > max_interval_ns:
+            return None
+        before, later = sorted_poses[after - 1], sorted_poses[after]
+        fraction = (int(stamp) - int(sorted_stamps[after - 1])) / (int(sorted_stamps[after]) - int(sorted_stamps[after - 1]))
+        poses.append(before @ scale_motion(np.linalg.inv(before) @ later, fraction))
+    return np.asarray(poses)
 
 
 def _statistics(statistics: ErrorStatistics) -> dict[str, float]:

@@ -199,11 +199,11 @@ class OdometryConfig:
 
     def __post_init__(self) -> None:
         if self.tracking not in ("hybrid", "learned"):
-            raise ValueError(f"odometry.tracking must be 'hybrid' or 'learned', got {self.tracking!r}")
+            raise ConfigError(f"odometry.tracking must be 'hybrid' or 'learned', got {self.tracking!r}")
         for name in ("tracking_voxel", "keyframe_distance", "keyframe_seconds", "initial_threshold",
                      "max_rmse", "max_prior_seconds"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"odometry.{name} must be positive, got {getattr(self, name)!r}")
+                raise ConfigError(f"odometry.{name} must be positive, got {getattr(self, name)!r}")
         for name in ("map_keyframes", "icp_iterations", "threads", "max_consecutive_rejections"):
             _check_optional_count(f"odometry.{name}", getattr(self, name))
 

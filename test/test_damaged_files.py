@@ -137,3 +137,22 @@ def test_kitti2bag_skips_an_empty_scan_with_a_warning_and_a_count(sequence: str,
     assert "skipped 1 empty scans" in captured.out and f"{second} is empty" in captured.err
     (cloud,) = iter_pointclouds(bag)
     np.testing.assert_array_equal(cloud.cloud.xyz, expected[:, :3])
+
+
+@pytest.mark.parametrize("suffix", [".pcd", ".npy", ".bin"])
+def test_every_reader_refuses_a_file_cut_short(tmp_path: Path, suffix: str) -> None:
+    import open3d as o3d
+
+    points = np.random.default_rng(4).uniform(-3, 3, (1000, 4)).astype(np.float32)
+    path = tmp_path / f"cloud{suffix}"
+    if suffix == ".pcd":
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[:, :3].astype(np.float64)))
+        assert o3d.io.write_point_cloud(str(path), cloud, write_ascii=False)
+    elif suffix == ".npy":
+        np.save(path, points)
+    else:
+        points.tofile(path)
+    np.testing.assert_allclose(read_points(path), points[:, :3], atol=1e-6)
+    os.truncate(path, path.stat().st_size // 2 + 3)
+    with pytest.raises(PointCloudIOError):
+        read_points(path)

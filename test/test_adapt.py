@@ -13,6 +13,7 @@ from dbenet_core.config import DescriptorConfig, preset
 from dbenet_core.registration import register
 from dbenet_core.geometry import rotation_to_quaternion
 from dbenet_core.synthetic import generate_drive
+from dbenet_core.training.adapt_report import compare
 from dbenet_core.training.adapt_inputs import poses_at_scans, read_pose_file, read_pose_topic, read_scans
 from msg_tools.bags import BagWriter
 from msg_tools.messages import jazzy_typestore
@@ -22,7 +23,7 @@ from msg_tools.poses import pose_stamped
 # A sparse 16-beam sensor, 2 m between scans: about 4,000 points a scan keep registration fast.
 SENSOR = {"num_beams": 16, "elevation_max_deg": 15.0, "elevation_min_deg": -15.0, "azimuth_resolution_deg": 1.0,
           "rate_hz": 5.0, "sensor_height": 1.0, "max_range": 60.0}
-FAST = ["--steps", "2", "--crop-voxels", "300", "--threads", "1", "--no-progress"]
+FAST = ["--steps", "2", "--crop-voxels", "300", "--max-distance", "6", "--threads", "1", "--no-progress"]
 START_NS = 10**9
 
 
@@ -77,7 +78,9 @@ def test_adapt_report_and_provenance(adapted):
         assert report[part]["registrations"] > 0
     assert report["pairs"]["training"] >= 4 and report["pairs"]["held_out"] >= 1
     assert report["training"]["steps"] == 2
-    assert (code == 1) == bool(report["dropped"]) == (report["recommended_model"] == "outdoor")
+    assert report["verdict"] in ("improved", "unchanged", "worse")
+    assert (code == 1) == bool(report["dropped"]) == (report["verdict"] == "worse")
+    assert (report["recommended_model"] == "model.safetensors") == (report["verdict"] == "improved")
     assert "before" in (out / "report.md").read_text()
     provenance = json.loads((out / "model.json").read_text())["provenance"]
     assert provenance["bag"]["name"] == "drive" and len(provenance["bag"]["sha256"]) == 64
@@ -97,6 +100,14 @@ def test_pose_sources_give_the_trajectory_at_the_scans(tmp_path, drive):
         indices, poses = poses_at_scans(trajectory, scans)
         assert indices.tolist() == list(range(10))
         np.testing.assert_allclose(poses, drive.poses, atol=1e-6)
+
+
+def test_verdict_flags_any_kept_out_drop():
+    before = {"inlier_ratio": 0.10, "success": 0.5, "ate_m": 1.0}
+    assert compare(before, {"inlier_ratio": 0.101, "success": 0.5, "ate_m": 1.01}) == ("unchanged", [])
+    assert compare(before, {"inlier_ratio": 0.12, "success": 0.5, "ate_m": 0.9}) == ("improved", [])
+    assert compare(before, {"inlier_ratio": 0.12, "success": 0.45, "ate_m": 0.9}) == ("worse", ["success"])
+    assert compare(before, {"inlier_ratio": 0.09, "success": 0.6, "ate_m": 1.2}) == ("worse", ["inlier_ratio", "ate_m"])
 
 
 def _refused(tmp_path: Path, bag: Path, *extra: str, capsys) -> str:

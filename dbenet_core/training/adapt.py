@@ -14,8 +14,10 @@
 Everything is written into ``.<DIR>.adapt-work`` next to ``DIR`` and moved into place at the end, so
 ``DIR`` is either complete or absent; ``--resume`` continues an interrupted fine-tuning from that
 folder's checkpoint (the pseudo poses and the before measurement are computed again, deterministically).
-Exit codes: 0 adapted, 1 the kept-out scores dropped (the input model stays the recommended one),
-2 bad input.
+Verdict: ``improved`` (the adapted model is recommended), ``unchanged`` (within the noise margin
+of :func:`~dbenet_core.training.adapt_report.compare`; the input model stays recommended) or
+``worse``. Exit codes: 0 improved or unchanged, 1 worse (kept-out scores dropped; the input model
+stays recommended), 2 bad input.
 """
 
 from __future__ import annotations
@@ -257,10 +259,10 @@ def _publish(out: Path, network, provenance: dict, curves: Path, input_model: st
         os.chmod(staging, 0o755)
         save_checkpoint(network, staging / "model.safetensors", provenance=provenance, fp16=True)
         after = measure(staging / "model.safetensors")
-        dropped = compare(before, after)
+        verdict, dropped = compare(before, after)
         shutil.copy(curves, staging / "curves.png")
-        report = {"verdict": "worse" if dropped else "adapted", "dropped": dropped,
-                  "recommended_model": input_model if dropped else "model.safetensors", **context,
+        report = {"verdict": verdict, "dropped": dropped,
+                  "recommended_model": "model.safetensors" if verdict == "improved" else input_model, **context,
                   "before": before, "after": after}
         write_report(staging, report)
         if out.exists():
@@ -302,7 +304,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``dbenet adapt``; 0 adapted, 1 kept-out scores dropped, 2 bad input (message on stderr)."""
+    """Run ``dbenet adapt``; 0 improved / unchanged, 1 kept-out scores dropped, 2 bad input (stderr)."""
     checks = PairCheckConfig(min_distance=args.min_distance, max_distance=args.max_distance)
     config = AdaptConfig(bag=args.bag, out=args.out, topic=args.topic, model=args.model, preset=args.preset,
                          poses=args.poses, pose_topic=args.pose_topic, minutes=args.minutes, steps=args.steps,

@@ -33,7 +33,7 @@ from dbenet_core.training.adapt_inputs import BagScans
 from dbenet_core.training.pseudo_poses import LEARNED_ODOMETRY, CheckedPair, PseudoTrajectory
 
 LIDAR_MAX_SHIFT = 5.0
-ATE_TOLERANCE = 1.10
+NOISE = 0.05
 METRICS = ("inlier_ratio", "success", "ate_m")
 
 
@@ -93,12 +93,20 @@ def _odometry_ate(scans: BagScans, trajectory: PseudoTrajectory, held_out: np.nd
     return float(absolute_trajectory_error(estimate, trajectory.poses[rows]).rmse), len(rows)
 
 
-def compare(before: dict, after: dict) -> list[str]:
-    """The kept-out scores that dropped: a lower inlier ratio or success rate, or an ATE over 110 %."""
-    dropped = [name for name in ("inlier_ratio", "success") if after[name] < before[name]]
-    if np.isfinite(before["ate_m"]) and not after["ate_m"] <= ATE_TOLERANCE * before["ate_m"]:
-        dropped.append("ate_m")
-    return dropped
+def compare(before: dict, after: dict) -> tuple[str, list[str]]:
+    """(verdict, scores that dropped) of the kept-out before / after.
+
+    A score drops with fewer successes, an inlier ratio under ``1 - NOISE`` of before, or an ATE
+    over ``1 + NOISE`` of before; "improved" needs more successes or one of the other two beyond
+    the same margin the other way, and nothing dropped; otherwise "unchanged"."""
+    ate_before, ate_after = before["ate_m"], after["ate_m"]
+    dropped = [name for name, worse in (
+        ("success", after["success"] < before["success"]),
+        ("inlier_ratio", after["inlier_ratio"] < (1.0 - NOISE) * before["inlier_ratio"]),
+        ("ate_m", np.isfinite(ate_before) and not ate_after <= (1.0 + NOISE) * ate_before)) if worse]
+    better = (after["success"] > before["success"] or after["inlier_ratio"] > (1.0 + NOISE) * before["inlier_ratio"]
+              or (np.isfinite(ate_before) and ate_after < (1.0 - NOISE) * ate_before))
+    return ("worse" if dropped else "improved" if better else "unchanged"), dropped
 
 
 def _cell(value) -> str:
@@ -115,6 +123,8 @@ def write_report(out: Path, report: dict) -> None:
     if report["dropped"]:
         lines += [f"Kept-out scores that dropped: {', '.join(report['dropped'])}; the input model stays the "
                   "recommended one.", ""]
+    elif report["verdict"] == "unchanged":
+        lines += ["No kept-out score moved beyond the noise margin; the input model stays the recommended one.", ""]
     lines += ["| kept-out part (last fifth of the bag) | before | after |", "|---|---|---|"]
     lines += [f"| {name} | {_cell(before[name])} | {_cell(after[name])} |"
               for name in (*METRICS, "registrations", "odometry_scans")]

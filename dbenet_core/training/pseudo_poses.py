@@ -110,24 +110,30 @@ def sequential_trajectory(points: list[np.ndarray], stamps: np.ndarray, config: 
 def candidate_pairs(trajectory: PseudoTrajectory, held_out: np.ndarray, checks: PairCheckConfig,
                     distance_range: tuple[float, float]) -> list[tuple[int, int, np.ndarray, float]]:
     """(source, target, chained T_target_source, distance m) of scans ``distance_range`` apart in the
-    same segment and the same part (``held_out`` [T] flags per bag scan)."""
+    same segment and the same part (``held_out`` [T] flags per bag scan): per scan, the nearest
+    partner, ``pairs_per_scan`` spread over the range, and the pair that closes the triplet of the
+    scan, its nearest partner and that partner's nearest partner (so that triplets can be checked)."""
     low, high = distance_range
     positions = trajectory.poses[:, :3, 3]
-    pairs = []
+    partners = []
     for a in range(len(trajectory.indices)):
         later = np.arange(a + 1, len(trajectory.indices))
         same = later[(trajectory.segments[later] == trajectory.segments[a])
                      & (held_out[trajectory.indices[later]] == held_out[trajectory.indices[a]])]
         distances = np.linalg.norm(positions[same] - positions[a], axis=1)
-        partners = same[(distances >= low) & (distances <= high)]
-        if len(partners) == 0:
+        partners.append(same[(distances >= low) & (distances <= high)])
+    chosen: dict[tuple[int, int], None] = {}
+    for a, candidates in enumerate(partners):
+        if len(candidates) == 0:
             continue
-        chosen = np.unique(np.round(np.linspace(0, len(partners) - 1, min(checks.pairs_per_scan, len(partners)))))
-        for b in partners[chosen.astype(int)]:
-            T = invert_transform(trajectory.poses[b]) @ trajectory.poses[a]
-            pairs.append((int(trajectory.indices[a]), int(trajectory.indices[b]), T,
-                          float(np.linalg.norm(positions[b] - positions[a]))))
-    return pairs
+        spread = np.unique(np.round(np.linspace(0, len(candidates) - 1, min(checks.pairs_per_scan, len(candidates)))))
+        chosen.update({(a, int(b)): None for b in candidates[spread.astype(int)]})
+        nearest = int(candidates[0])
+        if len(partners[nearest]) and int(partners[nearest][0]) in candidates:
+            chosen[(a, int(partners[nearest][0]))] = None
+    return [(int(trajectory.indices[a]), int(trajectory.indices[b]),
+             invert_transform(trajectory.poses[b]) @ trajectory.poses[a],
+             float(np.linalg.norm(positions[b] - positions[a]))) for a, b in chosen]
 
 
 class _FeatureCache:
@@ -161,7 +167,8 @@ def check_pairs(points: list[np.ndarray], candidates: list[tuple[int, int, np.nd
         result = register_features(features(source), features(target), config, prior=chained)
         if not result.accepted:
             summary.rejected_registration += 1
-            summary.rejections[result.reason] = summary.rejections.get(result.reason, 0) + 1
+            reason = str(result.reason).split(":")[0]
+            summary.rejections[reason] = summary.rejections.get(reason, 0) + 1
         elif result.fitness < checks.min_overlap:
             summary.low_overlap += 1
         elif not _agrees(result.transformation, chained, max_translation, checks.max_rotation_deg):

@@ -136,7 +136,8 @@ class McapFile:
                 return
             except _Damage as damage:
                 if data[damage.offset] == OP_CHUNK and end - damage.offset > RECORD_HEADER + CHUNK_HEADER:
-                    yield from self._chunk(data[damage.offset + RECORD_HEADER : end], damage.offset, wanted, findings)
+                    yield from self._chunk(data[damage.offset + RECORD_HEADER : end], damage.offset, wanted, findings,
+                                           cut=True)
                 resume = next((offset for offset in self._resume_at if offset > damage.offset), None)
                 skipped = (resume or end) - damage.offset
                 findings.append(f"{self.path.name}: unreadable record at {damage}; {skipped} bytes skipped"
@@ -154,10 +155,11 @@ class McapFile:
         elif op == OP_MESSAGE and len(body) >= MESSAGE_HEADER and (wanted is None or _u16(body, 0) in wanted):
             yield _u16(body, 0), _u64(body, 6), body[MESSAGE_HEADER:]
 
-    def _chunk(self, body: memoryview, offset: int, wanted: set[int] | None, findings: list[str]
+    def _chunk(self, body: memoryview, offset: int, wanted: set[int] | None, findings: list[str], cut: bool = False
                ) -> Iterator[tuple[int, int, memoryview]]:
-        """The messages of one chunk record (at file ``offset``); returns (records, damage offset in
-        them) when its inside is damaged, for the message index that follows, else None."""
+        """The messages of one chunk record (at file ``offset``; ``cut``: the file ends inside it);
+        returns (records, damage offset in them) when its inside is damaged, for the message index
+        that follows, else None."""
         compression = _string(body, 28)
         at = 32 + len(compression.encode())
         size, records = _u64(body, 16), body[at + 8 : at + 8 + _u64(body, at)]
@@ -172,8 +174,9 @@ class McapFile:
             for op, inner, inner_end in _records(records, 0, len(records)):
                 yield from self._record(op, records[inner:inner_end], wanted)
         except _Damage as damage:
-            findings.append(f"{self.path.name}: chunk at offset {offset} damaged at {damage}; the messages after it "
-                            "are read from its message index")
+            findings.append(f"{self.path.name}: chunk at offset {offset} " + (
+                f"cut at {damage}; the messages before the cut read" if cut else
+                f"damaged at {damage}; the messages after the damage looked up in its message index"))
             return records, damage.offset
         return None
 

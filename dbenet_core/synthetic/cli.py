@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     indoor.add_argument("--fusion", choices=("tsdf", "voxel"), default="tsdf",
                         help="tsdf: Kinect-like frames fused by TSDF (3DMatch); voxel: Gaussian noise, voxel average (fast)")
     indoor.add_argument("--frames", type=int, default=50, help="depth frames fused per fragment")
+    indoor.add_argument("--yaw-per-fragment", type=float, default=25.0,
+                        help="camera turn per fragment (degrees; smaller: more overlapping pairs)")
     indoor.add_argument("--stride", type=int, default=2, help="keep every stride-th pixel of the 640 x 480 camera")
     indoor.add_argument("--voxel-size", type=float, default=0.01, help="output voxel of the fragments (m)")
 
@@ -70,7 +72,8 @@ def _indoor(args: argparse.Namespace) -> str:
 
     summaries = synthesize_indoor(args.out, args.scenes, seed=args.seed, workers=args.workers, fragments=args.fragments,
                                   layout=args.layout, preview=args.preview, progress=True, fusion=args.fusion,
-                                  frames_per_fragment=args.frames, stride=args.stride, voxel_size=args.voxel_size)
+                                  frames_per_fragment=args.frames, stride=args.stride, voxel_size=args.voxel_size,
+                                  yaw_per_fragment_deg=args.yaw_per_fragment)
     pairs = sum(s.pairs for s in summaries)
     points = sum(s.mean_points for s in summaries) / len(summaries)
     listed = "pairs with overlap >= 0.10" if args.layout == "train" else "3DMatch + 3DLoMatch pairs"

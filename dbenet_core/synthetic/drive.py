@@ -34,7 +34,8 @@ class DriveOptions:
     """Trajectory of a drive: mean ``speed`` (m/s), scan ``rate_hz``, sensor height over the road,
     lateral ``lane_offset`` from the road centre (m, negative = right), road ``max_curvature`` (1/m),
     the street ``margin`` (m) built before the first and after the last pose, people on the sidewalks
-    and stopped vehicles in the lanes per 100 m of road, and the ``lidar`` (e.g.
+    and stopped vehicles in the lanes per 100 m of road, the mean distance between side-street
+    crossings (m; 0 for none), and the ``lidar`` (e.g.
     ``lidar_models.lidar_model("vlp16")``)."""
 
     speed: float = 10.0
@@ -45,6 +46,7 @@ class DriveOptions:
     margin: float = 80.0
     people_per_100m: float = 0.0
     vehicles_per_100m: float = 0.0
+    crossing_spacing: float = 0.0
     lidar: SpinningLidar = field(default_factory=SpinningLidar)
 
     def __post_init__(self) -> None:
@@ -93,7 +95,8 @@ def generate_drive(num_scans: int = 100, seed: int = 0, progress: bool = False, 
     ground = Ground.random(scene_rng)
     layout = StreetLayout(road_half_width=scene_rng.uniform(5.5, 7.5), sidewalk_width=scene_rng.uniform(2.0, 4.0),
                           people_per_100m=drive_options.people_per_100m,
-                          vehicles_per_100m=drive_options.vehicles_per_100m)
+                          vehicles_per_100m=drive_options.vehicles_per_100m,
+                          crossing_spacing=drive_options.crossing_spacing)
     mesh = street_scene(centreline, ground, layout, scene_rng)
     poses, times = vehicle_poses(centreline, ground, drive_options, num_scans, path_rng)
     raycaster = Raycaster(mesh)

@@ -3,7 +3,8 @@
     python -m dbenet_core.synthetic.figures --data ../shared/data --out docs/images [--seed 0]
 
 Real: a KITTI HDL-64 scan, a Hilti OS0-64 keyframe, a 3DMatch fragment (redkitchen, 2.5 cm) and a
-Kinect depth frame (slambook2); synthetic: the same kinds from this package with the same seed.
+Kinect depth frame (slambook2); synthetic: the same kinds from this package with the same seed
+(and a top view of the synthetic room's four fragments, docs/images/synthetic_fragment.png).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def _figure(columns: int, rows: int = 2):
 def _save(figure, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.tight_layout()
-    figure.savefig(path, dpi=72)
+    figure.savefig(path, dpi=66)
     return path
 
 
@@ -98,8 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     import open3d as o3d
 
-    from dbenet_core.synthetic.fragments import THREEDMATCH_LIKE, camera_path, generate_indoor_scene
+    from dbenet_core.geometry import transform_points
+    from dbenet_core.synthetic.fragments import THREEDMATCH_LIKE, Fragment, camera_path, generate_indoor_scene
     from dbenet_core.synthetic.kinect import KinectNoise, kinect_depth, render_depth
+    from dbenet_core.synthetic.preview import save_fragment_preview
     from dbenet_core.synthetic.room import room_scene
     from dbenet_core.synthetic.sensors import DepthCamera, Raycaster
     from dbenet_core.synthetic.walk import generate_lidar_sequence
@@ -110,13 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     print(lidar_figure([("real KITTI HDL-64E", kitti), ("synthetic street, hdl64", street),
                         ("synthetic street, vlp16", vlp16)], args.out / "synthetic_vs_kitti.png", 40.0))
     hilti = read_velodyne_bin(args.data / "train/hilti_os0/velodyne/000010.bin")
-    site = generate_lidar_sequence("industrial", "os0-64", 1, seed=args.seed).scans[0]
-    print(lidar_figure([("real Hilti OS0-64", hilti), ("synthetic site, os0-64", site)],
-                       args.out / "synthetic_vs_hilti.png", 20.0))
+    walk = generate_lidar_sequence("industrial", "os0-64", 8, seed=args.seed).scans
+    print(lidar_figure([("real Hilti OS0-64", hilti), ("synthetic site, os0-64, scan 0", walk[0]),
+                        ("synthetic site, scan 7", walk[7])], args.out / "synthetic_vs_hilti.png", 20.0))
     real = np.load(args.data / "3dmatch/redkitchen_0_5/cloud_bin_0.npy")
-    scene = generate_indoor_scene("figure", 1, seed=args.seed, **THREEDMATCH_LIKE)
+    scene = generate_indoor_scene("figure", 4, seed=args.seed, **THREEDMATCH_LIKE)
     print(fragment_figure([("real 3DMatch redkitchen #0", real), ("synthetic TSDF fragment", _voxelise(scene.fragments[0].points))],
                           args.out / "synthetic_vs_3dmatch.png"))
+    world = np.concatenate([transform_points(f.points, f.pose) for f in scene.fragments])
+    colors = np.concatenate([f.colors for f in scene.fragments])
+    print(save_fragment_preview(Fragment(world, np.eye(4), "figure", 0, colors), args.out / "synthetic_fragment.png"))
     real_depth = np.asarray(o3d.io.read_image(str(args.data / "train/slambook2_ch5_kinect/depth/000000.png"))) / 1000.0
     rng = np.random.default_rng(args.seed)
     mesh, room = room_scene(rng)

@@ -26,7 +26,7 @@ from dbenet_core.synthetic.tsdf import TsdfOptions, tsdf_fragment
 
 FUSIONS = ("voxel", "tsdf")
 # 3DMatch's recipe: 50 Kinect-like frames per fragment fused by TSDF, 320 x 240 rays per frame.
-THREEDMATCH_LIKE = {"fusion": "tsdf", "frames_per_fragment": 50, "stride": 2, "yaw_per_fragment_deg": 40.0}
+THREEDMATCH_LIKE = {"fusion": "tsdf", "frames_per_fragment": 50, "stride": 2, "yaw_per_fragment_deg": 25.0}
 
 
 @dataclass

@@ -34,7 +34,7 @@ class KinectNoise:
     grazing_deg: float = 80.0
     edge_jump: float = 0.05  # a depth edge: neighbours differ by more than edge_jump x z metres
     dark_albedo: float = 0.12
-    blob_fraction: float = 0.03
+    blob_fraction: float = 0.015
     pixel_dropout: float = 0.002
 
     def axial_sigma(self, z: np.ndarray, theta: np.ndarray) -> np.ndarray:

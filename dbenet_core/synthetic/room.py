@@ -5,8 +5,8 @@ bedroom 2.8-4.5 x 3-4.5 m, 2.4-2.8 m high). Its shell has walls with real openin
 leaf ajar, a corridor behind it) and 1-2 windows (frame, mullion, sill, radiator, curtains; no glass,
 which a depth camera does not see), skirting, sockets, switches, pictures and a ceiling lamp.
 Furniture (:mod:`furniture`) stands against the walls or in the room without overlapping (oriented
-rectangles), clutter stands on its tops and on the floor, and a disk around the room's free centre
-stays empty for the camera path.
+rectangles), clutter stands on its tops and on the floor, and a disk of 0.7 m somewhere on the floor
+(at least 0.5 m from the walls) stays empty for the camera path.
 """
 
 from __future__ import annotations
@@ -273,14 +273,17 @@ class RoomBuilder:
                           T @ T_item_surface @ pose(self.rng.uniform(-np.pi, np.pi), (x, y, 0.0)))
 
     def add_table_with_chairs(self, kind: str = "table") -> None:
-        """A free-standing table (or a long meeting table) with chairs on its sides, each chair placed only where free."""
+        """A table (or a long meeting table) with chairs around it, free-standing or, where it does not
+        fit, smaller or near a wall; the chairs stand inside the table's padded footprint."""
         rng = self.rng
-        width = rng.uniform(2.0, 3.6) if kind == "meeting" else None
-        table = items.table(rng, width=width, depth=rng.uniform(0.9, 1.2) if width else None)
-        hx, hy = table.half_extents
-        padded = Furniture(table.parts, (hx + 0.45, hy + 0.45), table.surfaces)
-        T = self.place(padded, against_wall=False)
-        if T is None:
+        for size, against_wall in ((1.0, False), (0.7, False), (0.7, True)):  # where a table fits
+            width = rng.uniform(2.0, 3.6) * size if kind == "meeting" else rng.uniform(0.8, 1.6) * max(size, 0.6)
+            table = items.table(rng, width=width, depth=rng.uniform(0.7, 1.1))
+            hx, hy = table.half_extents
+            T = self.place(Furniture(table.parts, (hx + 0.45, hy + 0.45), table.surfaces), against_wall=against_wall)
+            if T is not None:
+                break
+        else:
             return
         seats = [(x, side * (hy + 0.22), 0.0 if side < 0 else np.pi) for side in (-1, 1)
                  for x in np.linspace(-hx + 0.35, hx - 0.35, max(1, int(2 * hx / 0.65)))]
@@ -293,7 +296,7 @@ class RoomBuilder:
 FURNISHING = {  # room kind: (the items every room of the kind gets, the items that fill the rest)
     "bedroom": (["bed", "cabinet", "cabinet"], ["bookshelf", "cabinet", "desk", "plant", "chair"]),
     "living": (["sofa", "sofa", "screen_unit", "coffee_table"], ["bookshelf", "cabinet", "plant", "chair", "sofa"]),
-    "kitchen": (["kitchen", "table_with_chairs"], ["cabinet", "plant", "bookshelf", "chair"]),
+    "kitchen": (["kitchen", "small_table", "chair", "chair"], ["cabinet", "plant", "table_with_chairs", "chair"]),
     "office": (["desk", "desk", "desk"], ["desk", "bookshelf", "cabinet", "plant", "chair"]),
     "meeting": (["meeting_table", "screen_unit"], ["cabinet", "plant", "bookshelf"]),
 }
@@ -308,6 +311,8 @@ def _furnish(builder: RoomBuilder, name: str) -> None:
         builder.place(items.sofa(rng), against_wall=rng.random() < 0.7)
     elif name in ("plant", "chair"):
         builder.place(getattr(items, name)(rng), against_wall=rng.random() < 0.6)
+    elif name == "small_table":
+        builder.place(items.table(rng, width=rng.uniform(0.7, 1.1), depth=rng.uniform(0.6, 0.8)), against_wall=True)
     elif name == "coffee_table":
         builder.place(items.table(rng, width=rng.uniform(0.8, 1.3), depth=rng.uniform(0.5, 0.7), height=rng.uniform(0.38, 0.48)),
                       against_wall=False)
@@ -316,8 +321,10 @@ def _furnish(builder: RoomBuilder, name: str) -> None:
         unit.parts += items.screen(rng, pose(0.0, (0.0, -0.05, unit.surfaces[0][0][2, 3])))
         builder.place(unit, against_wall=True)
     elif name == "kitchen":
-        longest = max(builder.room.size_x, builder.room.size_y)
-        builder.place(items.kitchen_run(rng, min(longest - 0.2, rng.uniform(2.0, 4.0))), against_wall=True, tries=60)
+        length = min(max(builder.room.size_x, builder.room.size_y) - 0.2, rng.uniform(2.0, 4.0))
+        for scale in (1.0, 0.75, 0.5):  # shorter runs where the door or a radiator is in the way
+            if builder.place(items.kitchen_run(rng, max(1.2, length * scale)), against_wall=True) is not None:
+                break
     else:
         builder.add_table_with_chairs("meeting" if name == "meeting_table" else "table")
 
@@ -328,12 +335,14 @@ def room_scene(rng: np.random.Generator, kind: str | None = None) -> tuple[Scene
     kind = kind or str(rng.choice(list(ROOM_SIZES)))
     (x_range, y_range, h_range) = ROOM_SIZES[kind]
     size_x, size_y = rng.uniform(*x_range), rng.uniform(*y_range)
-    centre = np.array([size_x, size_y]) / 2 + rng.uniform(-0.2, 0.2, 2)
-    room = Room(size_x, size_y, rng.uniform(*h_range), free_centre=centre, free_radius=0.9, kind=kind)
+    free_radius = 0.7
+    margin = free_radius + 0.5  # the camera stands anywhere on the floor, so it sees across the room too
+    centre = rng.uniform([margin, margin], [max(margin, size_x - margin), max(margin, size_y - margin)])
+    room = Room(size_x, size_y, rng.uniform(*h_range), free_centre=centre, free_radius=free_radius, kind=kind)
     builder = RoomBuilder(room, rng)
     builder.add_shell()
     required, filler = FURNISHING[kind]
-    for name in required + [str(rng.choice(filler)) for _ in range(int(size_x * size_y / 2.5))]:
+    for name in required + [str(rng.choice(filler)) for _ in range(int(size_x * size_y / 2.0))]:
         _furnish(builder, name)
     for _ in range(int(size_x * size_y * rng.uniform(0.2, 0.6))):
         spot = Footprint(rng.uniform([0.3, 0.3], [size_x - 0.3, size_y - 0.3]), np.array([0.2, 0.2]), 0.0)

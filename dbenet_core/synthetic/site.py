@@ -113,6 +113,7 @@ class SiteBuilder:
         self.mesh = MeshBuilder()
 
     def put(self, mesh, T: np.ndarray, color, reflectivity: float = 0.5) -> None:
+        """Place ``mesh`` at T_world_object with an RGB ``color`` and a LiDAR ``reflectivity``."""
         self.mesh.add(mesh, T, reflectivity, color)
 
     def free(self, xy: np.ndarray, radius: float) -> bool:
@@ -299,11 +300,11 @@ def site_scene(rng: np.random.Generator, path_length: float) -> tuple[SceneMesh,
         builder.add_pipes(cell, int(rng.integers(1, 6)))
         if cell.kind == "hall":
             builder.add_columns_and_beams(cell)
-            for _ in range(int(rng.integers(1, 3 + area // 60))):
+            for _ in range(int(rng.integers(2, 4 + area // 25))):
                 (builder.add_machine, builder.add_rack)[int(rng.integers(2))](cell)
             if rng.random() < 0.5:
                 builder.add_stairs(cell)
-            for _ in range(int(area // 40)):
+            for _ in range(int(area // 20)):
                 xy = builder.spot(cell, 0.8)
                 if xy is not None:
                     add_parts(builder.mesh, pallet_with_load(rng), pose(rng.uniform(-np.pi, np.pi), (*xy, 0.0)))

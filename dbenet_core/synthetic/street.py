@@ -9,6 +9,7 @@ size, gap and offset is drawn at random so that no stretch of the street repeats
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +94,8 @@ class StreetLayout:
     sidewalk_height: float = 0.15
     people_per_100m: float = 0.0
     vehicles_per_100m: float = 0.0
+    crossing_spacing: float = 0.0  # mean distance between side-street crossings (m); 0: none
+    crossings: tuple[tuple[float, float], ...] = ()  # arc-length intervals of the crossings (m)
 
 
 def _grey(rng: np.random.Generator, low: float, high: float) -> np.ndarray:
@@ -128,6 +131,10 @@ class StreetBuilder:
         texture = 0.15 + 0.05 * self.rng.standard_normal(len(triangles))  # the road's intensity is not uniform
         self.mesh.add((vertices, triangles), np.eye(4), texture, (0.3, 0.3, 0.32))
 
+    def crosses(self, s0: float, s1: float) -> bool:
+        """Whether the stretch ``s0`` .. ``s1`` (arc length, metres) meets a side-street crossing."""
+        return any(s0 < b and a < s1 for a, b in self.layout.crossings)
+
     def add_sidewalks(self, s_start: float, s_stop: float, segment: float = 2.0) -> None:
         """Raised sidewalk slabs on both sides; their road-side faces are the kerbs."""
         lay = self.layout
@@ -135,6 +142,8 @@ class StreetBuilder:
         lateral = lay.road_half_width + lay.sidewalk_width / 2.0
         for side in (1.0, -1.0):
             for s in np.arange(s_start, s_stop, segment):
+                if self.crosses(s, s + segment):
+                    continue
                 slab = box(segment + 0.05, lay.sidewalk_width, lay.sidewalk_height + depth)
                 self.place(slab, s + segment / 2.0, side * lateral, (lay.sidewalk_height - depth) / 2.0,
                            0.35, (0.55, 0.55, 0.52))
@@ -150,7 +159,8 @@ class StreetBuilder:
                     s += gap
                     continue
                 width = self.rng.uniform(8.0, 28.0)
-                self.add_building(s + width / 2.0, width, side)
+                if not self.crosses(s, s + width):
+                    self.add_building(s + width / 2.0, width, side)
                 s += width + self.rng.uniform(0.0, 3.0)
 
     def add_building(self, s_mid: float, width: float, side: float) -> None:
@@ -261,7 +271,8 @@ class StreetBuilder:
                     s += rng.uniform(5.0, 25.0)
                     continue
                 length = rng.uniform(3.6, 5.2)
-                self.add_car(s + length / 2.0, side * (lay.road_half_width - 1.1), length)
+                if not self.crosses(s, s + length):
+                    self.add_car(s + length / 2.0, side * (lay.road_half_width - 1.1), length)
                 s += length + rng.uniform(0.6, 3.0)
 
     def add_car(self, s: float, lateral: float, length: float) -> None:
@@ -318,9 +329,14 @@ class StreetBuilder:
 
 
 def street_scene(centreline: Centreline, ground: Ground, layout: StreetLayout, rng: np.random.Generator) -> SceneMesh:
-    """The full street mesh along ``centreline`` (world frame, metres)."""
-    builder = StreetBuilder(centreline, ground, layout, rng)
+    """The full street mesh along ``centreline`` (world frame, metres); with a ``crossing_spacing``,
+    side streets 8-14 m wide cross it (no buildings, sidewalks or parked cars there)."""
     s_start, s_stop = float(centreline.arc_length[0]), float(centreline.arc_length[-1])
+    if layout.crossing_spacing > 0.0:
+        starts = s_start + np.cumsum(rng.uniform(0.5, 1.5, int((s_stop - s_start) / layout.crossing_spacing) + 1)
+                                     * layout.crossing_spacing)
+        layout = dataclasses.replace(layout, crossings=tuple((a, a + rng.uniform(8.0, 14.0)) for a in starts if a < s_stop))
+    builder = StreetBuilder(centreline, ground, layout, rng)
     builder.add_ground()
     builder.add_sidewalks(s_start, s_stop)
     builder.add_buildings(s_start, s_stop)

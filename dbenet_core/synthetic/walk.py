@@ -21,7 +21,7 @@ from dbenet_core.synthetic.sensors import Raycaster, SpinningLidar
 from dbenet_core.synthetic.site import resample_path, site_scene
 
 SITES = ("street", "industrial")
-STREET_CROWD = {"people_per_100m": 4.0, "vehicles_per_100m": 1.5}
+STREET_CROWD = {"people_per_100m": 4.0, "vehicles_per_100m": 1.5, "crossing_spacing": 120.0}
 
 
 @dataclass
@@ -89,7 +89,7 @@ def generate_site_walk(num_scans: int = 30, seed: int = 0, progress: bool = Fals
 
 def generate_lidar_sequence(site: str, sensor: str, num_scans: int, seed: int = 0, stream: int = 0,
                             progress: bool = False, **lidar_options) -> Drive:
-    """One LiDAR sequence: a drive down a street with people and traffic (``site="street"``, 10 Hz,
+    """One LiDAR sequence: a drive down a street with people, traffic and side streets (``site="street"``, 10 Hz,
     10 m/s) or a handheld walk through an industrial site (``"industrial"``, 1 Hz, 1.25 m/s), scanned
     by the model ``sensor`` of :data:`lidar_models.LIDAR_MODELS` with ``lidar_options`` overrides."""
     if site not in SITES:

@@ -76,14 +76,22 @@ def check_output_ply(path: str | Path) -> Path:
         raise PointCloudIOError(f"{path}: can only write .ply files")
     if path.is_dir():
         raise PointCloudIOError(f"{path}: is a directory, not a file to write")
-    ancestor = path.parent
-    while not ancestor.exists():
+    if (reason := unwritable_reason(path.parent)) is not None:
+        raise PointCloudIOError(f"{path}: cannot be written, {reason}")
+    return path
+
+
+def unwritable_reason(folder: str | Path) -> str | None:
+    """Why ``folder`` (existing or to be created) cannot hold new files, or None when it can: its
+    nearest existing ancestor must be a writable folder. Checks only; creates nothing."""
+    ancestor = Path(folder)
+    while not ancestor.exists() and ancestor != ancestor.parent:
         ancestor = ancestor.parent
     if not ancestor.is_dir():
-        raise PointCloudIOError(f"{path}: cannot be written, {ancestor} is a file, not a folder")
+        return f"{ancestor} is a file, not a folder"
     if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise PointCloudIOError(f"{path}: cannot be written, {ancestor} is not writable")
-    return path
+        return f"{ancestor} is not writable"
+    return None
 
 
 def read_transform(path: str | Path) -> np.ndarray:

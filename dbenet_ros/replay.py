@@ -51,6 +51,7 @@ from tqdm import tqdm
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError, report_input_error
 from dbenet_core.features import set_torch_threads
+from dbenet_core.io import unwritable_reason
 from dbenet_ros.ground_truth import ground_truth_from_bag, ground_truth_from_file
 from dbenet_ros.outputs import DIAGNOSTICS, OutputOptions
 from dbenet_ros.params import DEFAULT_PRESET, NodeParameters, node_parameters
@@ -129,20 +130,25 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def prepare_out_dir(out_dir: Path, overwrite: bool = False) -> None:
-    """Check and create the output folder before any work: ReplayError for a file, a folder that
-    cannot be written, or a non-empty folder without ``overwrite`` (which removes only replay's
-    own outputs, :data:`OUTPUT_NAMES`, and keeps anything else)."""
+def check_out_dir(out_dir: Path, overwrite: bool = False) -> None:
+    """Check the output folder before any work, changing nothing: ReplayError for a file, a place
+    that cannot be written, or a non-empty folder without ``overwrite``."""
     if out_dir.exists() and not out_dir.is_dir():
         raise ReplayError(f"--out {out_dir} is a file, not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()):
-        if not overwrite:
-            raise ReplayError(f"--out {out_dir} already exists and is not empty; pass --overwrite to replace "
-                              "the replay outputs in it")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+        raise ReplayError(f"--out {out_dir} already exists and is not empty; pass --overwrite to replace "
+                          "the replay outputs in it")
+    if (reason := unwritable_reason(out_dir)) is not None:
+        raise ReplayError(f"--out {out_dir} cannot be written: {reason}")
+
+
+def prepare_out_dir(out_dir: Path) -> None:
+    """Create the (checked) output folder, removing replay's own earlier outputs (:data:`OUTPUT_NAMES`,
+    ``--overwrite``) and keeping anything else there."""
+    try:
         for name in OUTPUT_NAMES:
             target = out_dir / name
             shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
-    try:
         out_dir.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryFile(dir=out_dir).close()
     except OSError as err:
@@ -169,7 +175,8 @@ def replay(
 ) -> ReplayResult:
     """Register every selected cloud of ``bag`` sequentially and write the outputs into ``out_dir``.
 
-    Everything that can be checked is checked before the work: ``out_dir`` (:func:`prepare_out_dir`),
+    Everything that can be checked is checked before the work (and before earlier outputs are
+    replaced): ``out_dir`` (:func:`check_out_dir`),
     the selection, and the ground truth: ``ground_truth_poses`` ([T, 4, 4], one per cloud of the
     topic in bag order, before selection) must cover the selection; else the bag's
     ``ground_truth_topic`` or ``/tf`` child ``ground_truth_frame`` (:mod:`dbenet_ros.ground_truth`).
@@ -187,7 +194,7 @@ def replay(
     """
     bag, out_dir = Path(bag), Path(out_dir)
     odometry = odometry or OdometryConfig(max_consecutive_rejections=max_consecutive_rejections)
-    prepare_out_dir(out_dir, overwrite)
+    check_out_dir(out_dir, overwrite)
     report = ReadReport()
     clouds = iter_pointclouds(bag, topic, start, end, every, on_error="report", report=report)
     first = next(clouds, None)
@@ -199,6 +206,7 @@ def replay(
                           f"of {first.topic}: one pose per cloud is needed")
     in_bag = None if ground_truth_poses is not None else ground_truth_from_bag(
         bag, first.frame_id, ground_truth_topic, ground_truth_frame)
+    prepare_out_dir(out_dir)
     counts, latencies, stamps, poses, indices = ReplayCounts(), [], [], [], []
     stopped = truth_note = None
     try:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import signal
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -131,17 +132,36 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Interrupted(KeyboardInterrupt):
+    """SIGTERM during a conversion: unwinds it, as Ctrl-C does, so that the partial bag is removed."""
+
+    def __init__(self, exit_code: int = 130) -> None:
+        super().__init__()
+        self.exit_code = exit_code
+
+
+def _interrupt(number: int, _frame: object) -> None:
+    raise _Interrupted(128 + number)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns the exit status (0 on success, 2 on bad input)."""
+    """Command line entry point; returns the exit status (0 on success, 2 on bad input, 130 / 143
+    after SIGINT / SIGTERM, which leave no bag and no partial bag behind)."""
     args = _parser().parse_args(argv)
     if not args.start_time >= 0:
         print(f"kitti2bag: error: --start-time must be non-negative, got {args.start_time}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         sequence = KittiSequence.from_dir(args.sequence_dir, args.poses)
         conversion = convert(sequence, args.output_bag, storage=args.storage, start_time_s=args.start_time)
     except InputError as err:
         return report_input_error("kitti2bag", err)
+    except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM through _interrupt
+        print(f"kitti2bag: interrupted; no bag written at {args.output_bag}", file=sys.stderr)
+        return getattr(stop, "exit_code", 130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     poses = "with" if sequence.poses_camera is not None else "without"
     skipped = f", skipped {len(conversion.empty_skipped)} empty scans" if conversion.empty_skipped else ""
     print(f"kitti2bag: wrote {conversion.written} scans {poses} ground-truth poses to {args.output_bag} "

@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -156,3 +160,18 @@ def test_every_reader_refuses_a_file_cut_short(tmp_path: Path, suffix: str) -> N
     os.truncate(path, path.stat().st_size // 2 + 3)
     with pytest.raises(PointCloudIOError):
         read_points(path)
+
+
+def test_kitti2bag_stopped_by_sigterm_leaves_nothing_behind(tmp_path: Path) -> None:
+    sequence = write_kitti_sequence(generate_drive(num_scans=30, seed=3), tmp_path / "long").sequence_dir
+    bag = tmp_path / "out_bag"
+    process = subprocess.Popen([sys.executable, "-m", "msg_tools.kitti2bag", str(sequence), str(bag)],
+                               cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not (tmp_path / ".out_bag.partial").exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 143 and "interrupted" in stderr and "Traceback" not in stderr, stderr
+    assert list(tmp_path.glob("*out_bag*")) == []

@@ -78,6 +78,8 @@ def test_out_is_checked_before_any_work_and_never_overwritten_silently(tmp_path:
     (earlier / "notes.txt").write_text("mine")
     assert replay_main([str(bag), "--out", str(earlier), *FAST]) == 2
     assert "--overwrite" in capsys.readouterr().err and (earlier / "metrics.json").read_text() == "{}"
+    assert replay_main([str(tmp_path / "missing"), "--out", str(earlier), "--overwrite", *FAST]) == 2
+    assert (earlier / "metrics.json").read_text() == "{}", "bad input found before earlier outputs are replaced"
     assert replay_main([str(bag), "--out", str(earlier), "--overwrite", *FAST]) == 0
     assert json.loads((earlier / "metrics.json").read_text())["counts"]["frames"] == 2
     assert (earlier / "notes.txt").read_text() == "mine", "--overwrite replaces only replay's outputs"

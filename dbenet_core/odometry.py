@@ -281,27 +281,33 @@ class Odometry:
     def _recover(self, points: np.ndarray, prepared: np.ndarray, stamp_s: float | None, prior_pose: np.ndarray,
                  tracked: TrackResult | None, velocity: bool) -> OdometryStep:
         """Register the scan globally against the last keyframes, newest first, without jump gates
-        (``prior_pose``, T_s0_sk, is an extra ICP guess only: after a kidnap it is wrong, and RANSAC
-        needs no guess); on success tracking resumes from the result and the scan becomes a
-        keyframe. ``velocity``: the motion found becomes the constant-velocity model (not after a
-        tracking failure, where the scan may have jumped)."""
+        (``prior_pose``, T_s0_sk, is an extra ICP guess once a motion is known; after a kidnap it
+        is wrong, and RANSAC needs no guess), then refine the estimate by tracking from it (kept
+        when its health checks pass); on success tracking resumes from the result and the scan
+        becomes a keyframe. ``velocity``: the motion found becomes the constant-velocity model
+        (not after a tracking failure, where the scan may have jumped)."""
         features = compute_features(points, self.config, "scan")
         result = None
         for reference in reversed(self._keyframes):
-            guess = invert_transform(reference.pose) @ prior_pose
+            guess = None if self._poses_in_segment < 2 else invert_transform(reference.pose) @ prior_pose
             result = register_features(features, reference.features, self._unprimed, guess)
-            if result.accepted:
-                previous = self.pose
-                motion = self._accept(reference.pose @ result.transformation, stamp_s, velocity)
-                self._keyframes.append(_GlobalKeyframe(self.pose.copy(), features, stamp_s))
-                self.tracker.map.add(self.pose, prepared)
-                self._keyframe_stamp = stamp_s
-                warnings = [] if tracked is None else [f"tracking failed ({tracked.reason}); "
-                                                       "recovered by the learned registration"]
-                return OdometryStep(self.pose.copy(), True, False, 0, result=result, estimator="learned",
-                                    motion=motion, covariance=_moved(result.covariance, invert_transform(previous)
-                                                                     @ reference.pose),
-                                    tracking=tracked, check=self._check_outcome, warnings=warnings)
+            if not result.accepted:
+                continue
+            previous = self.pose
+            pose = reference.pose @ result.transformation
+            covariance = _moved(result.covariance, invert_transform(previous) @ reference.pose)
+            refined = self.tracker.track(prepared, pose, jump_check=False)
+            if refined.reason is None:
+                pose, covariance = refined.pose, _moved(refined.covariance, invert_transform(previous))
+            motion = self._accept(pose, stamp_s, velocity)
+            self._keyframes.append(_GlobalKeyframe(self.pose.copy(), features, stamp_s))
+            self.tracker.map.add(self.pose, prepared)
+            self._keyframe_stamp = stamp_s
+            warnings = [] if tracked is None else [f"tracking failed ({tracked.reason}); "
+                                                   "recovered by the learned registration"]
+            return OdometryStep(self.pose.copy(), True, False, 0, result=result, estimator="learned",
+                                motion=motion, covariance=covariance, tracking=tracked,
+                                check=self._check_outcome, warnings=warnings)
         failure = "no keyframe" if result is None else result.reason
         reason = ("" if tracked is None else f"tracking failed ({tracked.reason}); ") + \
             f"learned registration failed ({failure})"

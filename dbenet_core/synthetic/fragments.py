@@ -106,11 +106,33 @@ def look_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return np.stack([c * right + s * down, -s * right + c * down, forward], axis=1)
 
 
+def aim_at_furniture(yaw: np.ndarray, positions: np.ndarray, height: np.ndarray, targets: np.ndarray,
+                     smoothing: int = 25) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw and pitch (radians) per frame, turned toward the furniture in view as a person scanning a
+    room does: the steady ``yaw`` [F] is pulled (by at most 30 deg) toward the targets' (x, y) [K, 2]
+    within 40 deg of it and 0.8-3.5 m of the camera ``positions`` [F, 2], and the camera at ``height``
+    [F] (m) looks down at them (0.6 m above the floor; 2.5 m away when nothing is in view). Both are
+    smoothed over ``smoothing`` frames."""
+    offsets = targets[None, :, :2] - positions[:, None, :]
+    distance = np.linalg.norm(offsets, axis=2)
+    delta = np.angle(np.exp(1j * (np.arctan2(offsets[..., 1], offsets[..., 0]) - yaw[:, None])))
+    weight = np.exp(-(delta / np.radians(25.0)) ** 2) * (np.abs(delta) < np.radians(40.0)) * (distance > 0.8) * (distance < 3.5)
+    total = weight.sum(axis=1) + 1e-2
+    shift = np.clip((weight * delta).sum(axis=1) / total, -np.radians(30.0), np.radians(30.0))
+    seen = ((weight * distance).sum(axis=1) + 1e-2 * 2.5) / total
+    kernel = np.ones(smoothing) / smoothing
+    smooth = [np.convolve(np.pad(v, smoothing // 2, mode="edge"), kernel, mode="same")[smoothing // 2:smoothing // 2 + len(v)]
+              for v in (shift, seen)]
+    pitch = -np.arctan2(height - 0.6, smooth[1])
+    return yaw + smooth[0], np.clip(pitch, -np.radians(45.0), -np.radians(5.0))
+
+
 def camera_path(room: Room, num_frames: int, yaw_per_frame: float, rng: np.random.Generator,
                 shake: float = 0.0) -> np.ndarray:
     """T_world_camera [num_frames, 4, 4]: a hand-held-like sweep around the room's free centre.
 
-    The camera circles within the free disk, turns steadily in yaw, and bobs in height and pitch;
+    The camera circles within the free disk, turns steadily in yaw, looks toward the furniture in
+    view (:func:`aim_at_furniture`, when the room lists ``targets``), and bobs in height and pitch;
     a hand's ``shake`` adds a smoothed random walk (``shake`` metres per frame, as many degrees x 100
     in rotation, e.g. 3 mm and 0.3 deg).
     """
@@ -120,6 +142,9 @@ def camera_path(room: Room, num_frames: int, yaw_per_frame: float, rng: np.rando
     circle = 0.45 * room.free_radius * np.stack([np.cos(yaw * 0.7 + phases[0]), np.sin(yaw * 0.9 + phases[1])], axis=1)
     height = rng.uniform(1.25, 1.6) + 0.15 * np.sin(0.05 * index + phases[2])
     pitch = np.radians(-18.0 + 12.0 * np.sin(0.04 * index + phases[3]))
+    if room.targets:
+        yaw, aimed = aim_at_furniture(yaw, room.free_centre + circle, height, np.array(room.targets))
+        pitch = aimed + np.radians(5.0 * np.sin(0.04 * index + phases[3]))
     roll = np.radians(4.0 * np.sin(0.07 * index + phases[4]))
     jitter = np.zeros((num_frames, 6))
     if shake > 0.0:

@@ -6,7 +6,8 @@ leaf ajar, a corridor behind it) and 1-2 windows (frame, mullion, sill, radiator
 which a depth camera does not see), skirting, sockets, switches, pictures and a ceiling lamp.
 Furniture (:mod:`furniture`) stands against the walls or in the room without overlapping (oriented
 rectangles), clutter stands on its tops and on the floor, and a disk of 0.7 m somewhere on the floor
-(at least 0.5 m from the walls) stays empty for the camera path.
+(its edge 1 m or more from the walls where the room allows) stays empty for the camera path; the
+camera looks toward the furniture (``Room.targets``).
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ class Room:
     free_radius: float
     kind: str = "living"
     occupied: list[Footprint] = field(default_factory=list)
+    targets: list[tuple[float, float]] = field(default_factory=list)  # furniture centres (x, y) the camera looks at
 
     def fits(self, footprint: Footprint) -> bool:
         """Whether ``footprint`` stays inside the walls, off the camera disk and off other furniture."""
@@ -259,6 +261,7 @@ class RoomBuilder:
             footprint = Footprint(T[:2, 3].copy(), half, float(np.arctan2(T[1, 0], T[0, 0])))
             if room.fits(footprint):
                 room.occupied.append(footprint)
+                room.targets.append((float(T[0, 3]), float(T[1, 3])))
                 self.add(item, T)
                 return T
         return None
@@ -267,7 +270,7 @@ class RoomBuilder:
         """Put ``item``'s parts at T_world_item and clutter on its surfaces."""
         add_parts(self.mesh, item.parts, T)
         for T_item_surface, width, depth in item.surfaces if clutter else []:
-            for _ in range(int(self.rng.poisson(max(0.5, 3.0 * width * depth)))):
+            for _ in range(int(self.rng.poisson(max(1.0, 8.0 * width * depth)))):
                 x, y = self.rng.uniform(-0.4, 0.4, 2) * (width, depth)
                 add_parts(self.mesh, items.clutter_item(self.rng),
                           T @ T_item_surface @ pose(self.rng.uniform(-np.pi, np.pi), (x, y, 0.0)))
@@ -336,15 +339,16 @@ def room_scene(rng: np.random.Generator, kind: str | None = None) -> tuple[Scene
     (x_range, y_range, h_range) = ROOM_SIZES[kind]
     size_x, size_y = rng.uniform(*x_range), rng.uniform(*y_range)
     free_radius = 0.7
-    margin = free_radius + 0.5  # the camera stands anywhere on the floor, so it sees across the room too
-    centre = rng.uniform([margin, margin], [max(margin, size_x - margin), max(margin, size_y - margin)])
+    margin = free_radius + 1.0  # the camera stands 1 m or more from the walls and sees across the room
+    half = np.array([size_x, size_y]) / 2
+    centre = rng.uniform(np.minimum(margin, half), np.maximum(np.array([size_x, size_y]) - margin, half))
     room = Room(size_x, size_y, rng.uniform(*h_range), free_centre=centre, free_radius=free_radius, kind=kind)
     builder = RoomBuilder(room, rng)
     builder.add_shell()
     required, filler = FURNISHING[kind]
-    for name in required + [str(rng.choice(filler)) for _ in range(int(size_x * size_y / 2.0))]:
+    for name in required + [str(rng.choice(filler)) for _ in range(int(size_x * size_y / 1.5))]:
         _furnish(builder, name)
-    for _ in range(int(size_x * size_y * rng.uniform(0.2, 0.6))):
+    for _ in range(int(size_x * size_y * rng.uniform(0.5, 1.2))):
         spot = Footprint(rng.uniform([0.3, 0.3], [size_x - 0.3, size_y - 0.3]), np.array([0.2, 0.2]), 0.0)
         if room.fits(spot):
             room.occupied.append(spot)

@@ -202,7 +202,9 @@ def _read_ply(path: Path) -> np.ndarray:
         properties.append(line.split()[1:])
     if not elements or elements[0][:2] != ["element", "vertex"] or len(elements[0]) != 3:
         return _read_open3d(path, None)
-    count = int(elements[0][2])
+    count = int(elements[0][2]) if elements[0][2].isdigit() else -1
+    if count <= 0:
+        raise PointCloudIOError(f"{path}: no points (its header gives {elements[0][2]!r} vertices)")
     names = [words[-1] for words in properties]
     if any(words[0] == "list" or words[0] not in PLY_TYPES for words in properties) or not {"x", "y", "z"} <= set(names):
         return _read_open3d(path, count)

@@ -32,7 +32,7 @@ from dbenet_core.synthetic import (
     write_threedmatch_train,
 )
 from dbenet_core.synthetic import cli
-from dbenet_core.synthetic.fragments import camera_path, voxel_average
+from dbenet_core.synthetic.fragments import aim_at_furniture, camera_path, voxel_average
 from dbenet_core.synthetic.kinect import KinectNoise, kinect_depth, render_depth
 from dbenet_core.synthetic.lidar_models import lidar_model
 from dbenet_core.synthetic.meshes import MeshBuilder, box, pose
@@ -376,3 +376,13 @@ def test_rooms_have_real_proportions_and_furniture_off_the_camera_disk(kind) -> 
         assert len(mesh.triangles) > 2000 and len(room.occupied) >= 3
         assert all(f.distance_to(room.free_centre) >= room.free_radius for f in room.occupied)
         assert not any(a.intersects(b) for i, a in enumerate(room.occupied) for b in room.occupied[i + 1:])
+
+
+def test_the_camera_turns_and_looks_down_toward_furniture_in_view() -> None:
+    yaw, positions, height = np.zeros(60), np.zeros((60, 2)), np.full(60, 1.5)
+    target = np.array([[2.0 * np.cos(0.4), 2.0 * np.sin(0.4)]])  # 2 m away, 23 deg to the left
+    aimed_yaw, pitch = aim_at_furniture(yaw, positions, height, target)
+    assert np.all((aimed_yaw > 0.1) & (aimed_yaw <= 0.4 + 1e-9))
+    np.testing.assert_allclose(pitch, -np.arctan2(1.5 - 0.6, 2.0), atol=0.05)
+    behind = aim_at_furniture(yaw, positions, height, -target)  # out of view: the steady turn is kept
+    np.testing.assert_allclose(behind[0], yaw, atol=1e-6)

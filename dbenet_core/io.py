@@ -249,10 +249,11 @@ def _pcd_points(path: Path) -> int | None:
     try:
         count = int(fields["POINTS"][0])
         stride = sum(int(size) * int(n) for size, n in zip(fields["SIZE"], fields.get("COUNT", ["1"] * len(fields["SIZE"]))))
+        binary = fields["DATA"][0] == "binary"
     except (KeyError, IndexError, ValueError):
         return None
     available = path.stat().st_size - header_size
-    if fields["DATA"][0] == "binary" and available < count * stride:
+    if binary and available < count * stride:
         raise PointCloudIOError(f"{path}: cut short: its header gives {count} points ({count * stride} bytes), "
                                 f"the file holds {available} bytes of them")
     return count

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from dbenet_core.datasets.kitti import KittiSequence
 from dbenet_core.datasets.threedmatch import ThreeDMatchTest, read_gt_info
-from dbenet_core.datasets.training_pairs import threedmatch_records
+from dbenet_core.datasets.training_pairs import kitti_records, threedmatch_records
 from dbenet_core.geometry import invert_transform, make_transform, transform_points
 from dbenet_core.io import read_points
 from dbenet_core.synthetic import (
@@ -302,6 +302,7 @@ def test_parallel_sets_are_deterministic_whatever_the_worker_count(tmp_path) -> 
         assert _files(tmp_path / f"{name}1") == _files(tmp_path / f"{name}2") != {}
         again = synthesize(tmp_path / f"{name}2", seed=3, workers=1, **options)
         assert [s.seconds for s in again] == [0.0, 0.0]  # finished items are kept
+    assert len(kitti_records(tmp_path / "lidar1", min_distance=0.5)) == 2  # the training reader pairs the scans
     other = synthesize_lidar(tmp_path / "other", seed=4, workers=1, **lidar)
     assert _files(tmp_path / "other") != _files(tmp_path / "lidar1") and other[0].settings["seed"] == 4
 

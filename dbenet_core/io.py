@@ -23,6 +23,9 @@ PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": 
              "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
              "double": "f8", "float64": "f8"}
 PLY_ENDIAN = {"binary_little_endian": "<", "binary_big_endian": ">"}
+PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
+             ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+PCD_DATA = ("ascii", "binary", "binary_compressed")
 ROTATION_TOLERANCE = 1e-2
 
 
@@ -46,7 +49,7 @@ def read_points(path: str | Path) -> np.ndarray:
     if suffix == ".ply":
         return _read_ply(path)
     if suffix == ".pcd":
-        return _read_open3d(path, _pcd_points(path))
+        return _read_pcd(path)
     raise PointCloudIOError(f"{path}: unsupported point-cloud type {suffix!r}; expected one of {POINT_CLOUD_SUFFIXES}")
 
 
@@ -210,21 +213,27 @@ def _read_ply(path: Path) -> np.ndarray:
         return _read_open3d(path, count)
     columns = [names.index(axis) for axis in "xyz"]
     if fmt == "ascii":
-        return _ascii_ply_points(path, header_size, count, len(names), columns)
+        return _ascii_points(path, header_size, count, len(names), columns)
     if fmt not in PLY_ENDIAN:
         raise PointCloudIOError(f"{path}: unknown PLY format {fmt!r}")
-    dtype = np.dtype([(name, PLY_ENDIAN[fmt] + PLY_TYPES[words[0]]) for name, words in zip(names, properties)])
+    dtype = np.dtype([(f"f{index}", PLY_ENDIAN[fmt] + PLY_TYPES[words[0]]) for index, words in enumerate(properties)])
+    vertices = _binary_records(path, header_size, count, dtype)
+    with np.errstate(over="ignore"):  # a value beyond float32 becomes inf, refused later as non-finite
+        return np.stack([vertices[f"f{column}"] for column in columns], axis=1).astype(np.float32)
+
+
+def _binary_records(path: Path, header_size: int, count: int, dtype: np.dtype) -> np.ndarray:
+    """``count`` records of ``dtype`` after the header; PointCloudIOError when the file holds fewer."""
     available = path.stat().st_size - header_size
     if available < count * dtype.itemsize:
         raise PointCloudIOError(
             f"{path}: cut short: its header gives {count} points ({count * dtype.itemsize} bytes), "
             f"the file holds {available} bytes of them ({available // dtype.itemsize} whole points)")
-    vertices = np.fromfile(path, dtype=dtype, count=count, offset=header_size)
-    with np.errstate(over="ignore"):  # a value beyond float32 becomes inf, refused later as non-finite
-        return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float32)
+    return np.fromfile(path, dtype=dtype, count=count, offset=header_size)
 
 
-def _ascii_ply_points(path: Path, header_size: int, count: int, width: int, columns: list[int]) -> np.ndarray:
+def _ascii_points(path: Path, header_size: int, count: int, width: int, columns: list[int]) -> np.ndarray:
+    """x, y, z (at ``columns``) of the first ``count`` text lines after the header, each of ``width`` numbers."""
     with path.open("rb") as handle:
         handle.seek(header_size)
         rows = [line.split() for line in handle.read().decode("ascii", errors="replace").splitlines() if line.strip()]
@@ -242,18 +251,32 @@ def _ascii_ply_points(path: Path, header_size: int, count: int, width: int, colu
         return points.astype(np.float32)
 
 
-def _pcd_points(path: Path) -> int | None:
-    """The point count of a PCD header, after checking that a binary PCD holds that many; None when unknown."""
+def _read_pcd(path: Path) -> np.ndarray:
+    """A PCD's x, y, z: its header checked whole (Open3D can crash on a malformed one), ``ascii`` and
+    ``binary`` data read here with the point count checked, ``binary_compressed`` through Open3D."""
     lines, header_size = _header_lines(path, b"DATA")
-    fields = {line.split()[0]: line.split()[1:] for line in lines if line and not line.startswith("#")}
+    fields = {line.split()[0]: line.split()[1:] for line in lines if line.split() and not line.startswith("#")}
     try:
-        count = int(fields["POINTS"][0])
-        stride = sum(int(size) * int(n) for size, n in zip(fields["SIZE"], fields.get("COUNT", ["1"] * len(fields["SIZE"]))))
-        binary = fields["DATA"][0] == "binary"
-    except (KeyError, IndexError, ValueError):
-        return None
-    available = path.stat().st_size - header_size
-    if binary and available < count * stride:
-        raise PointCloudIOError(f"{path}: cut short: its header gives {count} points ({count * stride} bytes), "
-                                f"the file holds {available} bytes of them")
-    return count
+        names, types = fields["FIELDS"], fields["TYPE"]
+        sizes = [int(size) for size in fields["SIZE"]]
+        counts = [int(count) for count in fields.get("COUNT", ["1"] * len(names))]
+        count, data = int(fields["POINTS"][0]), fields["DATA"][0]
+    except (KeyError, IndexError, ValueError) as error:
+        raise PointCloudIOError(f"{path}: malformed PCD header ({type(error).__name__}: {error})") from None
+    codes = [PCD_TYPES.get((kind, size)) for kind, size in zip(types, sizes)]
+    if (not len(names) == len(types) == len(sizes) == len(counts) or None in codes or min(counts, default=0) < 1
+            or not {"x", "y", "z"} <= set(names) or data not in PCD_DATA):
+        raise PointCloudIOError(f"{path}: malformed PCD header (FIELDS {names}, SIZE {sizes}, TYPE {types}, "
+                                f"COUNT {counts}, DATA {data!r})")
+    if count <= 0:
+        raise PointCloudIOError(f"{path}: no points (its header gives {count})")
+    if data == "binary_compressed":
+        return _read_open3d(path, count)
+    columns = [sum(counts[: names.index(axis)]) for axis in "xyz"]
+    if data == "ascii":
+        return _ascii_points(path, header_size, count, sum(counts), columns)
+    dtype = np.dtype([(f"f{index}", "<" + code, (n,)) for index, (code, n) in enumerate(zip(codes, counts))])
+    vertices = _binary_records(path, header_size, count, dtype)
+    flat = [np.asarray(vertices[f"f{names.index(axis)}"][:, 0], dtype=np.float64) for axis in "xyz"]
+    with np.errstate(over="ignore"):
+        return np.stack(flat, axis=1).astype(np.float32)

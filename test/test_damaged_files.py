@@ -175,3 +175,24 @@ def test_kitti2bag_stopped_by_sigterm_leaves_nothing_behind(tmp_path: Path) -> N
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 143 and "interrupted" in stderr and "Traceback" not in stderr, stderr
     assert list(tmp_path.glob("*out_bag*")) == []
+
+
+def test_pcd_files_are_read_here_and_a_malformed_header_is_refused_not_crashed_on(tmp_path: Path) -> None:
+    """Open3D 0.20 dies with a segmentation fault on a PCD whose COUNT is not a number and whose DATA
+    is unknown (found by fuzzing the headers)."""
+    import open3d as o3d
+
+    points = np.random.default_rng(5).uniform(-3, 3, (300, 3))
+    ascii_pcd = tmp_path / "ascii.pcd"
+    assert o3d.io.write_point_cloud(str(ascii_pcd), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)),
+                                    write_ascii=True)
+    np.testing.assert_allclose(read_points(ascii_pcd), points, atol=1e-5)
+    header = ascii_pcd.read_text().split("DATA ascii\n")[0]
+    broken = tmp_path / "broken.pcd"
+    broken.write_text(header.replace("COUNT 1 1 1", "COUNT 1 ascii 1") + "DATA element\n" + "x" * 3600)
+    with pytest.raises(PointCloudIOError, match="malformed PCD header"):
+        read_points(broken)
+    lines = ascii_pcd.read_text().splitlines()
+    ascii_pcd.write_text("\n".join(lines[:-100]) + "\n")
+    with pytest.raises(PointCloudIOError, match="header gives 300 points, the file holds 200 lines"):
+        read_points(ascii_pcd)

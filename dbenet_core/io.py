@@ -36,7 +36,9 @@ class PointCloudIOError(InputError):
 def read_points(path: str | Path) -> np.ndarray:
     """Read a point cloud file into a ``[N, 3]`` float32 array (metres, the file's own frame).
 
-    ``.ply`` / ``.pcd`` are read with Open3D; ``.npy`` must hold an ``N x C`` numeric array with
+    ``.ply`` / ``.pcd`` are read here (header checked whole, point count against the header; rare
+    layouts, PLY with list properties or vertices after another element and compressed PCD, through
+    Open3D with the count checked); ``.npy`` must hold an ``N x C`` numeric array with
     ``C >= 3`` (the first three columns are x, y, z); ``.bin`` is a KITTI velodyne scan
     (float32 x, y, z, reflectance).
     """

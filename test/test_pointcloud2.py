@@ -344,3 +344,28 @@ def test_encode_marks_non_finite_clouds_not_dense_and_decode_reports_them() -> N
     assert not msg.is_dense
     decoded = decode_pointcloud2(msg)
     assert decoded.num_dropped == 1 and len(decoded.xyz) == 3
+
+
+def test_encode_writes_float32_positions_and_intensity_and_bools_as_uint8() -> None:
+    """float64 input still gives FLOAT32 x, y, z and intensity (what every consumer expects)."""
+    xyz = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    msg = encode_pointcloud2(xyz, stamp_ns=1, frame_id="f", intensity=np.array([0.5, 0.25]),
+                             extra_fields={"valid": np.array([True, False])}, flavour="rosbags")
+    assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
+        ("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1), ("valid", 16, 2, 1)]
+    assert msg.point_step == 17 and not msg.is_bigendian
+    decoded = decode_pointcloud2(msg)
+    np.testing.assert_array_equal(decoded.xyz, xyz.astype(np.float32))
+    np.testing.assert_array_equal(decoded.intensity, [0.5, 0.25])
+    np.testing.assert_array_equal(decoded.fields["valid"], [1, 0])
+
+
+@pytest.mark.parametrize(("intensity", "extra", "message"), [
+    (np.zeros(2), {"intensity": np.zeros(2)}, "intensity given both as argument and in extra_fields"),
+    (None, {"rgb": np.zeros((2, 0))}, "field 'rgb' has zero components"),
+    (None, {"ring": np.zeros(3)}, r"field 'ring' must have shape \[2\] or \[2, k\]"),
+])
+def test_encode_refuses_ambiguous_or_misshapen_fields_naming_them(intensity, extra, message) -> None:
+    with pytest.raises(PointCloud2Error, match=message):
+        encode_pointcloud2(np.zeros((2, 3)), stamp_ns=1, frame_id="f", intensity=intensity, extra_fields=extra,
+                           flavour="rosbags")

@@ -45,6 +45,9 @@ def main() -> int:
     parser.add_argument("--untrained", action="store_true", help="measure random-init networks of the same shape")
     parser.add_argument("--margin", type=float, default=2.0, help="factor for the suggested floors / ceilings")
     args = parser.parse_args()
+    from dbenet_core.features import set_torch_threads
+
+    set_torch_threads(1)  # as the test (conftest's one_torch_thread)
     with tempfile.TemporaryDirectory() as folder:
         if args.untrained:
             write_untrained(Path(folder))

@@ -76,9 +76,9 @@ def model_of(preset_name: str) -> str:
 
 
 def ransac_config(preset_name: str) -> RegistrationConfig:
-    """The preset with the model under test and no ICP refinement, one torch thread (deterministic, 2 cores)."""
+    """The preset with the model under test and no ICP refinement."""
     config = preset(preset_name)
-    descriptor = DescriptorConfig(name="dbenet", model=model_of(preset_name), threads=1)
+    descriptor = DescriptorConfig(name="dbenet", model=model_of(preset_name))
     return config.replace(descriptor=descriptor, refine=RefineConfig(method="none"))
 
 

@@ -387,3 +387,17 @@ def test_the_camera_turns_and_looks_down_toward_furniture_in_view() -> None:
     np.testing.assert_allclose(pitch, -np.arctan2(1.5 - 0.6, 2.0), atol=0.05)
     behind = aim_at_furniture(yaw, positions, height, -target)  # out of view: the steady turn is kept
     np.testing.assert_allclose(behind[0], yaw, atol=1e-6)
+
+
+def test_the_kitti_car_hides_the_ground_around_the_hdl64_as_in_kitti() -> None:
+    builder = MeshBuilder()
+    builder.add(box(200.0, 200.0, 0.1), pose(0.0, (0.0, 0.0, -1.73 - 0.05)), 0.5, (0.5, 0.5, 0.5))  # the road
+    scan = lidar_model("hdl64", azimuth_resolution_deg=1.0).scan(Raycaster(builder.build()), np.eye(4),
+                                                                 np.random.default_rng(0))
+    ahead = scan[(np.abs(scan[:, 1]) < 1.0) & (scan[:, 0] > 0.0)]
+    aside = scan[np.abs(scan[:, 0]) < 1.0]
+    # the real KITTI scan 00/000000's nearest ground returns: 4.56 m ahead, 3.78 m aside
+    assert 4.3 < ahead[:, 0].min() < 4.8 and 3.5 < np.abs(aside[:, 1]).min() < 3.9
+    unblocked = lidar_model("hdl64", azimuth_resolution_deg=1.0, ego_box=None)
+    free = unblocked.scan(Raycaster(builder.build()), np.eye(4), np.random.default_rng(0))
+    assert np.abs(free[np.abs(free[:, 1]) < 1.0, 0]).min() < 4.0  # without the car the lowest beam lands at 3.7 m

@@ -32,8 +32,10 @@ def _vlp32c_elevations() -> tuple[float, ...]:
 
 LIDAR_MODELS: dict[str, SpinningLidar] = {
     # Velodyne HDL-64E S2 as mounted on the KITTI car: ~120 m, +-2 cm, 10 Hz, about 2000 columns.
+    # The car's body (4.1 x 1.7 m, 1 m high, the sensor 1.73 m up) hides the ground within 3.7-4.6 m, as in KITTI.
     "hdl64": SpinningLidar(elevations_deg=_hdl64e_elevations(), azimuth_resolution_deg=0.18, min_range=2.0,
-                           max_range=120.0, range_noise=0.02, dropout=0.02, attenuation=0.004),
+                           max_range=120.0, range_noise=0.02, dropout=0.02, attenuation=0.004,
+                           ego_box=((-2.2, -0.85, -1.45), (1.9, 0.85, -0.73))),
     # Velodyne HDL-32E (nuScenes): -30.67 .. +10.67 deg in 1.33 deg steps, 0.16 deg columns at 10 Hz.
     "hdl32": SpinningLidar(elevations_deg=tuple(np.linspace(10.67, -30.67, 32).round(3)),
                            azimuth_resolution_deg=0.16, min_range=1.0, max_range=100.0, range_noise=0.02,

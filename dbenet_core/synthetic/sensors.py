@@ -131,7 +131,8 @@ class SpinningLidar:
     Range noise is Gaussian with ``range_noise`` metres. A return is missing with probability
     ``dropout``, more often with range (kept with probability exp(-``attenuation`` x range), range in
     metres), outside ``min_range`` .. ``max_range``, and at grazing incidence beyond
-    ``max_incidence_deg``. Intensity = reflectivity x cos(incidence) plus
+    ``max_incidence_deg``; rays that cross ``ego_box`` (the vehicle carrying the sensor, a box in the
+    sensor frame) return nothing. Intensity = reflectivity x cos(incidence) plus
     ``intensity_noise``, clipped to [0, 1] and quantised to 0.01 like KITTI's reflectance.
     The scan is taken at one instant (no motion distortion).
     """
@@ -148,6 +149,7 @@ class SpinningLidar:
     intensity_noise: float = 0.03
     elevations_deg: tuple[float, ...] | None = None
     attenuation: float = 0.0
+    ego_box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def __post_init__(self) -> None:
         if self.elevations_deg is not None:
@@ -174,6 +176,16 @@ class SpinningLidar:
         el, az = np.meshgrid(elevation, azimuth, indexing="ij")
         return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
 
+    def blocked_by_ego(self, directions: np.ndarray) -> np.ndarray:
+        """Whether each ray [M, 3] (sensor frame, from the origin) crosses ``ego_box`` (min and max
+        corners, metres, sensor frame): the carrying vehicle's body, whose returns are not kept."""
+        low, high = (np.asarray(corner, dtype=np.float64) for corner in self.ego_box)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = low / directions, high / directions
+        near = np.nanmax(np.minimum(t0, t1), axis=1)
+        far = np.nanmin(np.maximum(t0, t1), axis=1)
+        return (far >= np.maximum(near, 0.0)) & (far > 0.0)
+
     def range_loss(self, ranges: np.ndarray) -> np.ndarray:
         """Probability [M] that a return at ``ranges`` (metres; inf where nothing was hit) is lost to attenuation."""
         if self.attenuation == 0.0:
@@ -190,6 +202,8 @@ class SpinningLidar:
             & (hits.cos_incidence >= np.cos(np.radians(self.max_incidence_deg)))
             & (rng.random(len(directions)) >= self.dropout + (1.0 - self.dropout) * self.range_loss(hits.t))
         )
+        if self.ego_box is not None:
+            valid &= ~self.blocked_by_ego(directions)
         ranges = hits.t[valid] + rng.normal(scale=self.range_noise, size=int(valid.sum()))
         reflectivity = raycaster.mesh.reflectivity[hits.triangle[valid]]
         intensity = reflectivity * hits.cos_incidence[valid] + rng.normal(scale=self.intensity_noise, size=len(ranges))

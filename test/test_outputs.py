@@ -12,7 +12,7 @@ from dbenet_core.geometry import make_transform, transform_points
 from dbenet_core.odometry import OdometryStep
 from dbenet_core.registration import RegistrationResult
 from dbenet_ros.outputs import ALIGNED_POINTS, CORRESPONDENCES, ODOMETRY, POSE, TF, OutputBuilder, OutputOptions
-from msg_tools.messages import stamp_ns_of
+from msg_tools.messages import jazzy_typestore, stamp_ns_of
 from msg_tools.pointcloud2 import decode_pointcloud2
 from msg_tools.poses import pose_msg_to_matrix, pose_to_matrix
 
@@ -23,14 +23,20 @@ COVARIANCE = np.diag([1e-4, 4e-4, 9e-4, 1e-6, 2e-6, 3e-6])
 POINTS = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]])
 
 
-def learned_step(pose: np.ndarray) -> OdometryStep:
-    """A step whose motion the learned registration estimated against the previous scan."""
-    result = RegistrationResult(
-        transformation=MOTION, accepted=True, reason=None, fitness=1.0, inlier_rmse=0.01, num_inliers=3,
-        source_keypoints=POINTS, target_keypoints=transform_points(POINTS, MOTION),
+def registration(T_target_source: np.ndarray) -> RegistrationResult:
+    """An accepted registration of POINTS (source) onto their image under ``T_target_source``."""
+    return RegistrationResult(
+        transformation=T_target_source, accepted=True, reason=None, fitness=1.0, inlier_rmse=0.01, num_inliers=3,
+        source_keypoints=POINTS, target_keypoints=transform_points(POINTS, T_target_source),
         correspondences=np.array([[0, 0], [1, 1], [2, 2]]), inlier_mask=np.array([True, True, False]),
         covariance=COVARIANCE, timings={})
-    return OdometryStep(pose, True, False, 0, result=result, estimator="learned", motion=MOTION, covariance=COVARIANCE)
+
+
+def learned_step(pose: np.ndarray, T_target_source: np.ndarray = MOTION) -> OdometryStep:
+    """A step whose motion (MOTION from the previous scan) the learned registration estimated,
+    against the previous scan (``T_target_source`` = MOTION) or an older keyframe."""
+    return OdometryStep(pose, True, False, 0, result=registration(T_target_source), estimator="learned",
+                        motion=MOTION, covariance=COVARIANCE)
 
 
 @pytest.fixture
@@ -57,7 +63,13 @@ def test_a_learned_step_publishes_every_output_with_its_frames_and_stamps(builde
     t, q = transform.transform.translation, transform.transform.rotation
     np.testing.assert_allclose(pose_to_matrix((t.x, t.y, t.z), (q.x, q.y, q.z, q.w)), pose, atol=1e-12)
     odometry = messages[ODOMETRY]
+    assert (odometry.header.frame_id, odometry.child_frame_id, stamp_ns_of(odometry.header)) == ("odom", FRAME, SECOND_NS)
     np.testing.assert_allclose(pose_msg_to_matrix(odometry.pose.pose), pose, atol=1e-12)
+    store = jazzy_typestore()
+    for message, msgtype in ((relative, "geometry_msgs/msg/PoseWithCovarianceStamped"), (odometry, "nav_msgs/msg/Odometry"),
+                             (messages[TF], "tf2_msgs/msg/TFMessage")):
+        assert message.__msgtype__ == msgtype and len(store.serialize_cdr(message, msgtype)) > 0, "writable to a bag"
+    assert transform.__msgtype__ == "geometry_msgs/msg/TransformStamped"
 
     # The markers and the aligned cloud lie in the target (previous) scan's frame and carry its stamp.
     markers = messages[CORRESPONDENCES].markers
@@ -65,6 +77,20 @@ def test_a_learned_step_publishes_every_output_with_its_frames_and_stamps(builde
     aligned = messages[ALIGNED_POINTS]
     assert (aligned.header.frame_id, stamp_ns_of(aligned.header)) == (FRAME, FIRST_NS)
     np.testing.assert_allclose(decode_pointcloud2(aligned).xyz, transform_points(POINTS, MOTION), atol=1e-6)
+
+
+def test_a_registration_against_an_older_keyframe_is_drawn_in_the_previous_scan_frame(builder):
+    """The learned estimate came from a keyframe 2 m behind the previous scan (T_keyframe_source);
+    the markers and the aligned cloud are moved into the previous scan's frame by T_previous_keyframe."""
+    T_previous_keyframe = make_transform(np.eye(3), [-2.0, 0.0, 0.0])
+    T_keyframe_source = np.linalg.inv(T_previous_keyframe) @ MOTION
+    messages = builder.odometry_step(learned_step(MOTION.copy(), T_keyframe_source), POINTS, SECOND_NS, FRAME)
+    np.testing.assert_allclose(decode_pointcloud2(messages[ALIGNED_POINTS]).xyz, transform_points(POINTS, MOTION),
+                               atol=1e-6)
+    lines = [m for m in messages[CORRESPONDENCES].markers if len(m.points)]
+    ends = np.array([[p.x, p.y, p.z] for m in lines for p in m.points])
+    np.testing.assert_allclose(np.unique(ends.round(6), axis=0), np.unique(transform_points(POINTS, MOTION).round(6), axis=0),
+                               atol=1e-6)
 
 
 def test_the_twist_is_the_motion_over_the_stamps_in_the_current_frame(builder):
@@ -79,7 +105,8 @@ def test_the_twist_is_the_motion_over_the_stamps_in_the_current_frame(builder):
 
 
 def test_a_step_at_the_same_stamp_has_no_twist_and_a_rejection_publishes_nothing(builder):
-    step = OdometryStep(MOTION.copy(), True, False, 0, estimator="tracking", motion=MOTION, covariance=COVARIANCE)
+    step = OdometryStep(MOTION.copy(), True, False, 0, result=registration(MOTION), estimator="tracking",
+                        motion=MOTION, covariance=COVARIANCE)  # the learned check ran, tracking gave the pose
     messages = builder.odometry_step(step, POINTS, FIRST_NS, FRAME)
     assert CORRESPONDENCES not in messages and ALIGNED_POINTS not in messages, "only a learned estimate has matches"
     twist = messages[ODOMETRY].twist

@@ -127,6 +127,20 @@ def centre_of(points: np.ndarray) -> np.ndarray:
     return np.asarray(points, dtype=np.float64).mean(axis=0)
 
 
+DESCRIPTOR_GRID_VOXELS = 8
+"""A cloud is described centred on the multiple of 8 voxels (the network's coarsest stride) nearest
+to its mean, not on the mean itself: a shift by a fraction of a voxel moves every point against the
+voxel grid and changes the voxelised input. On the shared 3DMatch fragments, which are already
+voxelised at the indoor preset's 2.5 cm, centring on the exact mean lowered the shipped indoor
+model's inlier ratio from 0.05-0.06 to 0.01-0.02; with the grid-aligned centre the network sees
+the same voxels as at the cloud's own coordinates."""
+
+
+def grid_centre(points: np.ndarray, cell: float) -> np.ndarray:
+    """:func:`centre_of` rounded to a multiple of ``cell`` metres in each axis (float64)."""
+    return np.round(centre_of(points) / cell) * cell
+
+
 def _translation(offset: np.ndarray) -> np.ndarray:
     return make_transform(np.eye(3), offset)
 
@@ -144,7 +158,7 @@ def compute_features(points: np.ndarray, config: RegistrationConfig, role: str =
     if len(kept) == 0:
         raise RegistrationError(f"{role}: no points within range [{voxel.min_range}, {voxel.max_range}] m of the sensor")
     preprocessed = time.perf_counter()
-    origin = centre_of(kept)
+    origin = grid_centre(kept, DESCRIPTOR_GRID_VOXELS * config.voxel_size)
     local_keypoints, descriptors = describe((kept - origin).astype(np.float32), config, viewpoint=-origin)
     keypoints = local_keypoints.astype(np.float64) + origin
     if len(keypoints) < config.ransac.ransac_n:

@@ -74,7 +74,7 @@ def test_adapt_report_and_provenance(adapted):
     code, out, root = adapted
     report = json.loads((out / "report.json").read_text())
     for part in ("before", "after"):
-        assert set(report[part]) >= {"inlier_ratio", "success", "ate_m", "registrations", "odometry_scans"}
+        assert set(report[part]) >= {"inlier_ratio", "success", "ate_m", "registrations", "odometry_scans", "odometry_accepted"}
         assert report[part]["registrations"] > 0
     assert report["pairs"]["training"] >= 4 and report["pairs"]["held_out"] >= 1
     assert report["training"]["steps"] == 2

@@ -70,9 +70,10 @@ class AdaptConfig:
     ``preset``: indoor / outdoor (default: the shipped model's name, or the checkpoint's voxel,
     else outdoor). ``minutes`` bounds the fine-tuning (checkpointed), ``steps`` caps it.
 
-    Defaults: ``freeze="encoder+decoder"`` (DBENet Table 5's best, and the stage-2 recipe of the
-    shipped weights; docs/MODELS.md "Adapting to your sensor"), learning rate 0.01 (a tenth of
-    training from transferred weights: fine-tuning a trained model). ``teacher``: the descriptor
+    Defaults: ``freeze="none"``: on the real hilti_os0 bag, 10 minutes of fine-tuning every weight
+    raised the kept-out inlier ratio to 0.030 against 0.026 with DBENet Table 5's
+    ``encoder+decoder`` (from 0.024; docs/MODELS.md "Adapting to your sensor"); learning rate 0.01
+    (a tenth of training from transferred weights: fine-tuning a trained model). ``teacher``: the descriptor
     of the pseudo ground truth, ``fpfh`` (SGP's bootstrap; independent of the model being adapted,
     which may fail on the new sensor: the shipped outdoor model registers a synthetic 16-beam drive
     at identity, FPFH does not) or ``model`` (the input model).
@@ -89,7 +90,7 @@ class AdaptConfig:
     steps: int = 2000
     device: str = "cpu"
     seed: int = 0
-    freeze: str = "encoder+decoder"
+    freeze: str = "none"
     teacher: str = "fpfh"
     lr: float = 0.01
     batch: int = 2
@@ -122,7 +123,7 @@ def resolve_model(config: AdaptConfig) -> tuple[str, str, str]:
     return model, chosen, network.config.variant
 
 
-def _teacher_config(base: RegistrationConfig, config: AdaptConfig) -> RegistrationConfig:
+def teacher_config(base: RegistrationConfig, config: AdaptConfig) -> RegistrationConfig:
     """The preset with the teacher's descriptor, the device and threads, and ICP refinement on."""
     name = "fpfh" if config.teacher == "fpfh" else "dbenet"
     descriptor = dataclasses.replace(base.descriptor, name=name, device=config.device, threads=config.threads)
@@ -215,7 +216,7 @@ def adapt(config: AdaptConfig) -> dict:
 
 def _adapt_in(config: AdaptConfig, work: Path, model: str, setting: str, variant: str) -> dict:
     base = preset(setting)
-    registration = _teacher_config(base.replace(descriptor=DescriptorConfig(model=model)), config)
+    registration = teacher_config(base.replace(descriptor=DescriptorConfig(model=model)), config)
     scans = read_scans(config.bag, config.topic, base.voxel_size, config.max_scans, config.min_scans)
     digest = bag_sha256(config.bag)
     span = scans.stamps[-1] - scans.stamps[0]

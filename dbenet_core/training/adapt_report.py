@@ -73,24 +73,28 @@ def evaluate_model(scans: BagScans, pairs: list[CheckedPair], trajectory: Pseudo
                       if result.num_correspondences else 0.0)
         rotation, translation = transform_errors(result.transformation, truth)
         successes.append(bool(result.accepted and rotation < max_rotation and translation < max_translation))
-    ate, count = _odometry_ate(scans, trajectory, held_out, config)
+    ate, count, accepted = _odometry_ate(scans, trajectory, held_out, config)
     return {"inlier_ratio": float(np.mean(ratios)) if ratios else float("nan"),
             "success": float(np.mean(successes)) if successes else float("nan"),
-            "registrations": len(successes), "ate_m": ate, "odometry_scans": count}
+            "registrations": len(successes), "ate_m": ate, "odometry_scans": count,
+            "odometry_accepted": accepted}
 
 
 def _odometry_ate(scans: BagScans, trajectory: PseudoTrajectory, held_out: np.ndarray,
-                  config: RegistrationConfig) -> tuple[float, int]:
-    """ATE RMSE (m) of odometry over the largest kept-out segment of the pseudo trajectory."""
+                  config: RegistrationConfig) -> tuple[float, int, int]:
+    """ATE RMSE (m) of odometry over the largest kept-out segment of the pseudo trajectory, its
+    number of scans and of scans the odometry registered (the first one counts as registered)."""
     rows = np.flatnonzero(held_out[trajectory.indices])
     if len(rows) < 2:
-        return float("nan"), 0
+        return float("nan"), 0, 0
     segment = np.bincount(trajectory.segments[rows]).argmax()
     rows = rows[trajectory.segments[rows] == segment]
     odometry = Odometry(config, LEARNED_ODOMETRY)
-    estimate = np.stack([odometry.register_frame(scans.points[trajectory.indices[row]], float(scans.stamps[trajectory.indices[row]])).pose
-                         for row in rows])
-    return float(absolute_trajectory_error(estimate, trajectory.poses[rows]).rmse), len(rows)
+    steps = [odometry.register_frame(scans.points[trajectory.indices[row]], float(scans.stamps[trajectory.indices[row]]))
+             for row in rows]
+    estimate = np.stack([step.pose for step in steps])
+    return (float(absolute_trajectory_error(estimate, trajectory.poses[rows]).rmse), len(rows),
+            sum(step.accepted for step in steps))
 
 
 def compare(before: dict, after: dict) -> tuple[str, list[str]]:
@@ -127,7 +131,7 @@ def write_report(out: Path, report: dict) -> None:
         lines += ["No kept-out score moved beyond the noise margin; the input model stays the recommended one.", ""]
     lines += ["| kept-out part (last fifth of the bag) | before | after |", "|---|---|---|"]
     lines += [f"| {name} | {_cell(before[name])} | {_cell(after[name])} |"
-              for name in (*METRICS, "registrations", "odometry_scans")]
+              for name in (*METRICS, "registrations", "odometry_scans", "odometry_accepted")]
     lines += ["", f"Input model `{report['input_model']}`, preset {report['preset']}, pose source: "
               f"{report['pose_source']}.",
               f"Pairs: {pairs['candidates']} candidates, {pairs['training']} for training and {pairs['held_out']} "

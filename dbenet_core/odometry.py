@@ -18,13 +18,15 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from dbenet_core.config import OdometryConfig, RegistrationConfig
-from dbenet_core.geometry import adjoint, invert_transform, motion_magnitude, scale_motion
+from dbenet_core.geometry import adjoint, invert_transform, make_transform, motion_magnitude, scale_motion, transform_points
 from dbenet_core.registration import Features, RegistrationResult, compute_features, register_features
 from dbenet_core.tracking import Keyframe, Tracker, TrackResult
 
 Estimator = Literal["learned", "tracking"]
+# Keyframes with learned features kept for recovery (the newest first) and the next check.
 GLOBAL_KEYFRAMES = 3
 
 
@@ -282,23 +284,33 @@ class Odometry:
                  tracked: TrackResult | None, velocity: bool) -> OdometryStep:
         """Register the scan globally against the last keyframes, newest first, without jump gates
         (``prior_pose``, T_s0_sk, is an extra ICP guess once a motion is known; after a kidnap it
-        is wrong, and RANSAC needs no guess), then refine the estimate by tracking from it (kept
-        when its health checks pass); on success tracking resumes from the result and the scan
+        is wrong, and RANSAC needs no guess), after a tracking failure also with the scan turned by
+        ``recovery_yaws_deg`` (learned descriptors are not invariant to large rotations), then refine
+        the estimate by tracking from it (kept when its health checks pass and it moved the estimate
+        beyond the check tolerance: RANSAC without a guess can under-estimate the motion); on success tracking resumes from the result and the scan
         becomes a keyframe. ``velocity``: the motion found becomes the constant-velocity model
         (not after a tracking failure, where the scan may have jumped)."""
         features = compute_features(points, self.config, "scan")
         result = None
-        for reference in reversed(self._keyframes):
-            guess = None if self._poses_in_segment < 2 else invert_transform(reference.pose) @ prior_pose
-            result = register_features(features, reference.features, self._unprimed, guess)
+        yaws = (0.0, *self.odometry.recovery_yaws_deg) if tracked is not None else (0.0,)
+        turned = {0.0: features}  # the scan turned by a yaw; the estimate is turned back below
+        for yaw, reference in ((yaw, reference) for yaw in yaws for reference in reversed(self._keyframes)):
+            turn = make_transform(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
+            if yaw not in turned:
+                turned[yaw] = compute_features(transform_points(points, turn), self.config, "scan")
+            guess = None if self._poses_in_segment < 2 else invert_transform(reference.pose) @ prior_pose @ \
+                invert_transform(turn)
+            result = register_features(turned[yaw], reference.features, self._unprimed, guess)
             if not result.accepted:
                 continue
             previous = self.pose
-            pose = reference.pose @ result.transformation
+            pose = reference.pose @ result.transformation @ turn
             covariance = _moved(result.covariance, invert_transform(previous) @ reference.pose)
             refined = self.tracker.track(prepared, pose, jump_check=False)
-            if refined.reason is None:
+            if refined.reason is None and self._beyond_tolerance(invert_transform(pose) @ refined.pose):
                 pose, covariance = refined.pose, _moved(refined.covariance, invert_transform(previous))
+            elif refined.reason is not None and yaw:  # a turned scan's estimate must pass the tracker's checks too (ground-only scans fool it)
+                continue
             motion = self._accept(pose, stamp_s, velocity)
             self._keyframes.append(_GlobalKeyframe(self.pose.copy(), features, stamp_s))
             self.tracker.map.add(self.pose, prepared)
@@ -312,6 +324,11 @@ class Odometry:
         reason = ("" if tracked is None else f"tracking failed ({tracked.reason}); ") + \
             f"learned registration failed ({failure})"
         return self._reject(reason, result=result, estimator="learned", tracking=tracked)
+
+    def _beyond_tolerance(self, difference: np.ndarray) -> bool:
+        """Whether two estimates differing by ``difference`` (4x4) disagree beyond the check tolerance."""
+        rotation_deg, translation = motion_magnitude(difference)
+        return translation > self.odometry.check_tolerance or rotation_deg > self.odometry.check_tolerance_deg
 
     def _keyframe_due(self, stamp_s: float | None) -> bool:
         """A new map keyframe: ``keyframe_distance`` m or ``keyframe_seconds`` s past the last one."""
@@ -346,7 +363,7 @@ class Odometry:
             corrected = check.reference.pose @ result.transformation
             rotation_deg, translation = motion_magnitude(invert_transform(pose) @ corrected)
             agreement = f"{translation:.2f} m / {rotation_deg:.2f} deg"
-            if translation > self.odometry.check_tolerance or rotation_deg > self.odometry.check_tolerance_deg:
+            if self._beyond_tolerance(invert_transform(pose) @ corrected):
                 correction = corrected @ invert_transform(pose)
                 self.pose = correction @ self.pose
                 self.tracker.map.correct(correction, check.keyframe)

@@ -23,6 +23,9 @@ from dbenet_core.geometry import adjoint, crop_range, invert_transform, motion_m
 # small_gicp's information matrix is over (rotation, translation) of a perturbation on the right
 # (in the source frame); the package's covariances are (x, y, z, roll, pitch, yaw) on the left.
 TRANSLATION_FIRST = np.r_[3:6, 0:3]
+# The adaptive threshold measures a rotation error as its arc at the maximum range (KISS-ICP);
+# with an unbounded range (the indoor preset) the arc is taken at this range (m).
+MAX_ARC_RANGE = 100.0
 
 
 def deskew(points: np.ndarray, times: np.ndarray, scan_motion: np.ndarray) -> np.ndarray:
@@ -131,12 +134,13 @@ class Tracker:
 
     def __init__(self, config: OdometryConfig, min_range: float, max_range: float) -> None:
         self.config, self.min_range, self.max_range = config, min_range, max_range
-        self.map = LocalMap(config.map_keyframes, config.tracking_voxel / 2.0, config.threads)
-        self.threshold = AdaptiveThreshold(config.initial_threshold, config.min_motion, min(max_range, 100.0))
+        self.reset()
 
     def reset(self) -> None:
         """Forget the map and the threshold's history."""
-        self.__init__(self.config, self.min_range, self.max_range)  # type: ignore[misc]
+        config = self.config
+        self.map = LocalMap(config.map_keyframes, config.tracking_voxel / 2.0, config.threads)
+        self.threshold = AdaptiveThreshold(config.initial_threshold, config.min_motion, min(self.max_range, MAX_ARC_RANGE))
 
     def prepare(self, points: np.ndarray, times: np.ndarray | None, scan_motion: np.ndarray) -> np.ndarray:
         """Range-cropped ``[N, 3]`` float64 points, deskewed when per-point ``times`` (s) are given."""

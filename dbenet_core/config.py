@@ -52,14 +52,13 @@ class DescriptorConfig:
     ``model`` is a shipped model name (``indoor``, ``outdoor``) or a checkpoint path; it is used by
     the ``dbenet`` descriptor only. FPFH radii are multiples of the voxel size.
 
-    ``threads``: torch intra-op threads for the network, the feature matching and RANSAC, set by
-    :func:`~dbenet_core.registration.compute_features` and :func:`~dbenet_core.registration.register`
-    when it differs; process-wide and sticky: None leaves the current setting (torch's default is
-    one per core). On 2 cores, describing a KITTI scan took 0.60 s with 2 threads and 0.93 s with 1
-    on an idle machine, but 2.45 s with 2 and 0.92 s with 1 while another process kept one core
-    busy: OpenMP threads that have to share a core wait for each other (``bench/threads.py``,
-    docs/benchmarks/threads.md). Where other processes share the cores, as on a robot's computer,
-    1 is the robust choice.
+    ``threads``: torch intra-op threads for the network, the feature matching and RANSAC. Torch's
+    setting is process-wide and taken by each thread at its first torch call, so the library never
+    changes it: the process's entry point (the node at start-up, before its worker thread starts;
+    ``replay``; ``dbenet eval real``) applies it once with
+    :func:`~dbenet_core.features.set_torch_threads`. None leaves torch's setting (one per core).
+    Where other processes share the cores, as on a robot's computer, 1 is the robust choice
+    (docs/benchmarks/threads.md).
     """
 
     name: DescriptorName = "dbenet"
@@ -137,7 +136,7 @@ class GateConfig:
     distance): residuals of a wrong alignment spread evenly over that ball give an RMSE of about
     0.77 of the distance, a correct one about half (docs/PRESETS.md).
     ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
-    motion (sequential mode) or to identity when no prior is given.
+    motion (sequential mode); without a prior (a pair) they do not apply.
     """
 
     min_inliers: int = 30
@@ -145,6 +144,60 @@ class GateConfig:
     max_inlier_rmse_factor: float = 1.0
     max_translation: float = math.inf
     max_rotation_deg: float = math.inf
+
+
+@dataclass
+class RegistrationConfig:
+    """The whole pipeline: voxel -> descriptors -> matching -> RANSAC -> refinement -> gates."""
+
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    gates: GateConfig = field(default_factory=GateConfig)
+
+    @property
+    def voxel_size(self) -> float:
+        return self.voxel.voxel_size
+
+    @property
+    def ransac_distance(self) -> float:
+        """RANSAC inlier distance in metres."""
+        return self.ransac.distance_factor * self.voxel.voxel_size
+
+    @property
+    def refine_distance(self) -> float:
+        """ICP correspondence distance in metres."""
+        return self.refine.distance_factor * self.voxel.voxel_size
+
+    @property
+    def max_inlier_rmse(self) -> float:
+        """Largest accepted inlier RMSE in metres."""
+        return self.gates.max_inlier_rmse_factor * self.voxel.voxel_size
+
+    def replace(self, **sections: Any) -> "RegistrationConfig":
+        """Return a copy with whole sections replaced, e.g. ``cfg.replace(voxel=VoxelConfig(0.05))``."""
+        return dataclasses.replace(self, **sections)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "RegistrationConfig":
+        """Build from a nested dict (e.g. parsed YAML); unknown keys raise :class:`ConfigError`."""
+        kinds = {f.name: f.default_factory for f in dataclasses.fields(cls)}  # type: ignore[misc]
+        sections = {}
+        for name, values in data.items():
+            if name not in kinds:
+                raise ConfigError(f"unknown configuration section {name!r}; expected one of {sorted(kinds)}")
+            section_cls = type(kinds[name]())
+            known = {f.name for f in dataclasses.fields(section_cls)}
+            unknown = set(values) - known
+            if unknown:
+                raise ConfigError(f"unknown keys in section {name!r}: {sorted(unknown)}")
+            sections[name] = section_cls(**values)
+        return cls(**sections)
 
 
 TrackingMode = Literal["hybrid", "learned"]
@@ -211,60 +264,6 @@ class OdometryConfig:
                 raise ConfigError(f"odometry.{name} must be positive, got {getattr(self, name)!r}")
         for name in ("map_keyframes", "icp_iterations", "threads", "max_consecutive_rejections"):
             _check_optional_count(f"odometry.{name}", getattr(self, name))
-
-
-@dataclass
-class RegistrationConfig:
-    """The whole pipeline: voxel -> descriptors -> matching -> RANSAC -> refinement -> gates."""
-
-    voxel: VoxelConfig = field(default_factory=VoxelConfig)
-    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
-    match: MatchConfig = field(default_factory=MatchConfig)
-    ransac: RansacConfig = field(default_factory=RansacConfig)
-    refine: RefineConfig = field(default_factory=RefineConfig)
-    gates: GateConfig = field(default_factory=GateConfig)
-
-    @property
-    def voxel_size(self) -> float:
-        return self.voxel.voxel_size
-
-    @property
-    def ransac_distance(self) -> float:
-        """RANSAC inlier distance in metres."""
-        return self.ransac.distance_factor * self.voxel.voxel_size
-
-    @property
-    def refine_distance(self) -> float:
-        """ICP correspondence distance in metres."""
-        return self.refine.distance_factor * self.voxel.voxel_size
-
-    @property
-    def max_inlier_rmse(self) -> float:
-        """Largest accepted inlier RMSE in metres."""
-        return self.gates.max_inlier_rmse_factor * self.voxel.voxel_size
-
-    def replace(self, **sections: Any) -> "RegistrationConfig":
-        """Return a copy with whole sections replaced, e.g. ``cfg.replace(voxel=VoxelConfig(0.05))``."""
-        return dataclasses.replace(self, **sections)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "RegistrationConfig":
-        """Build from a nested dict (e.g. parsed YAML); unknown keys raise :class:`ConfigError`."""
-        kinds = {f.name: f.default_factory for f in dataclasses.fields(cls)}  # type: ignore[misc]
-        sections = {}
-        for name, values in data.items():
-            if name not in kinds:
-                raise ConfigError(f"unknown configuration section {name!r}; expected one of {sorted(kinds)}")
-            section_cls = type(kinds[name]())
-            known = {f.name for f in dataclasses.fields(section_cls)}
-            unknown = set(values) - known
-            if unknown:
-                raise ConfigError(f"unknown keys in section {name!r}: {sorted(unknown)}")
-            sections[name] = section_cls(**values)
-        return cls(**sections)
 
 
 def indoor() -> RegistrationConfig:

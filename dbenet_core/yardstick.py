@@ -17,7 +17,10 @@ source: any rotation about its centroid for depth-camera data, a yaw about the s
 horizontal shift of up to 5 m for LiDAR. A trial succeeds when RE < 15 deg and TE < 0.3 m indoors,
 RRE < 5 deg and RTE < 2 m for LiDAR ("precise": < 1 deg and < 0.3 m). The inlier ratio is the
 fraction of the matched keypoints within 0.10 m (indoor) / 1.2 m (LiDAR) of each other under the
-ground truth, as in training validation.
+ground truth, as in training validation. With ``--walk`` the Hilti keyframes 20-29 are also run as
+sequential odometry with each descriptor (the learned registration on every scan, as ``replay
+-p tracking:=learned`` runs it, through the same :class:`~dbenet_core.odometry.Odometry`): scans
+accepted and ATE against the LIO poses.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ LIDAR_MAX_SHIFT_M = 5.0
 HILTI_TEST_FRAMES = range(20, 30)
 HILTI_GAPS = (1, 2, 4)
 HILTI_TARGET_STRIDE = 2
+HILTI_PRIOR_SECONDS = 2.0  # the keyframes are 1.5 s apart: the motion prior must span one step
 KINECT_SPLITS = ((0, 1), (2, 3, 4)), ((0, 1, 2), (3, 4))
 # Open3D 0.20's ScalableTSDFVolume extracts no points from these frames; a UniformTSDFVolume over the
 # frames' bounds at 2 cm (below the indoor preset's 2.5 cm voxels) does.
@@ -207,6 +211,32 @@ def run_trials(pairs: list[RealPair], descriptors: dict[str, dict[str, Registrat
     return trials
 
 
+def hilti_walk(shared_data: Path, descriptors: dict[str, dict[str, RegistrationConfig]]) -> dict[str, dict[str, float]]:
+    """Sequential odometry over the Hilti keyframes 20-29 (1.5 s apart) with each descriptor, the
+    learned registration on every scan (``tracking: learned``, as ``replay`` runs it): label ->
+    {"scans", "accepted", "ate_m"} (ATE after SE(3) alignment against the LIO poses)."""
+    from dbenet_core.config import OdometryConfig
+    from dbenet_core.datasets.kitti import KittiSequence, read_times
+    from dbenet_core.metrics import absolute_trajectory_error
+    from dbenet_core.odometry import Odometry
+
+    folder = Path(shared_data) / "train" / "hilti_os0"
+    sequence = KittiSequence.from_dir(folder, folder / "poses.txt")
+    frames = list(HILTI_TEST_FRAMES)
+    truth = np.linalg.inv(sequence.poses_velo[frames[0]]) @ sequence.poses_velo[frames]
+    stamps = read_times(folder / "times.txt")[frames]
+    walks = {}
+    for label, configs in descriptors.items():
+        odometry = Odometry(configs["outdoor"], OdometryConfig(tracking="learned", max_prior_seconds=HILTI_PRIOR_SECONDS))
+        steps = [odometry.register_frame(sequence.scan(frame)[:, :3], float(stamp), "os0")
+                 for frame, stamp in zip(frames, stamps)]
+        poses = np.stack([step.pose for step in steps])
+        walks[label] = {"scans": len(frames), "accepted": sum(step.accepted for step in steps[1:]),
+                        "ate_m": float(absolute_trajectory_error(poses, truth).rmse)}
+        odometry.close()
+    return walks
+
+
 def _figures(trials: list[Trial]) -> dict[str, float]:
     successful = [t for t in trials if t.success] or trials
     return {"trials": len(trials),
@@ -278,6 +308,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--descriptors", nargs="+", choices=("dbenet", "fpfh"), default=["dbenet", "fpfh"])
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     parser.add_argument("--out", type=Path, help="folder for yardstick.json and yardstick.md")
+    parser.add_argument("--walk", action="store_true",
+                        help="also run sequential odometry over the Hilti keyframes 20-29 with each descriptor")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -297,6 +329,11 @@ def run(args: argparse.Namespace) -> dict:
               "models": {"indoor": args.indoor_model or "indoor", "outdoor": args.outdoor_model or "outdoor"},
               "summary": summary, "trials": [asdict(t) for t in trials]}
     table = render_markdown(summary)
+    if args.walk:
+        report["walk"] = hilti_walk(args.shared_data, configs)
+        table += "\n| Hilti walk (keyframes 20-29) | scans accepted | ATE m |\n|---|---|---|\n" + "".join(
+            f"| {label} | {walk['accepted']} / {walk['scans'] - 1} | {walk['ate_m']:.3f} |\n"
+            for label, walk in report["walk"].items())
     print(table)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -79,3 +79,12 @@ def test_eval_real_registers_the_kitti_pair_with_fpfh_at_a_random_pose(tmp_path)
 def test_eval_real_without_the_data_folder_is_bad_input(tmp_path, capsys):
     assert dbenet(["eval", "real", "--shared-data", str(tmp_path / "absent"), "--quiet"]) == 2
     assert "absent" in capsys.readouterr().err
+
+
+@needs_shared
+def test_hilti_walk_with_fpfh_accepts_every_scan_and_tracks_the_lio_poses():
+    configs = {"fpfh": yardstick.descriptor_configs({}, threads=None)["fpfh"]}
+    walk = yardstick.hilti_walk(SHARED, configs)["fpfh"]
+    assert walk["scans"] == len(yardstick.HILTI_TEST_FRAMES)
+    assert walk["accepted"] == walk["scans"] - 1
+    assert walk["ate_m"] < 0.045  # measured 0.015 m (2026-12-17)

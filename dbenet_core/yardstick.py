@@ -10,7 +10,8 @@ depth-camera data, ``outdoor`` for LiDAR) on four groups of real pairs:
   first camera (indoor);
 - ``kitti``: the KITTI pair of ``kitti/`` against its ICP-refined reference (outdoor);
 - ``hilti``: the Hilti OS0 keyframes 20-29 of ``train/hilti_os0``: every other one (20, 22, ...)
-  paired with the keyframe 1, 2 and 4 later (11 pairs, 1.3-5 m apart; outdoor). Keyframes 0-19 are training data (docs/MODELS.md) and never enter the yardstick.
+  paired with the keyframe 1, 2 and 4 later within 20-29 (12 pairs, 1.3-5 m apart; outdoor).
+  Keyframes 0-19 are training data (docs/MODELS.md) and never enter the yardstick.
 
 Each pair is registered at its recorded pose and under ``poses`` seeded random re-posings of the
 source: any rotation about its centroid for depth-camera data, a yaw about the sensor plus a

@@ -6,8 +6,8 @@ depth-camera data, ``outdoor`` for LiDAR) on four groups of real pairs:
 
 - ``3dmatch``: the two 3DMatch pairs of ``3dmatch/`` (indoor);
 - ``kinect``: the five RGB-D frames of ``train/slambook2_ch5_kinect`` fused with Open3D's TSDF
-  integration (a uniform 2 cm volume) into fragments ({0, 1} / {2, 3, 4} and {0, 1, 2} / {3, 4}), each in the frame of its
-  first camera (indoor);
+  integration (a uniform 2 cm volume) into fragments ({0, 1} / {2, 3, 4} and {0, 1, 2} / {3, 4}),
+  each in the frame of its first camera (indoor);
 - ``kitti``: the KITTI pair of ``kitti/`` against its ICP-refined reference (outdoor);
 - ``hilti``: the Hilti OS0 keyframes 20-29 of ``train/hilti_os0``: every other one (20, 22, ...)
   paired with the keyframe 1, 2 and 4 later within 20-29 (12 pairs, 1.3-5 m apart; outdoor).

@@ -76,19 +76,25 @@ def test_play_republishes_clouds_with_their_fields_stamps_and_clock(drive_bag, c
         assert np.array_equal(decoded.fields["i"], original.cloud.fields["i"])
 
 
-def test_a_malformed_cloud_is_skipped_and_playback_goes_on(tmp_path: Path, context) -> None:
-    bag = tmp_path / "bag"
-    stamps = write_drive_bag(bag, num_scans=4, malformed={1})
-    recorder_node = rclpy.create_node("dbenet_play_malformed_probe", context=context)
-    player = rclpy.create_node("dbenet_play_malformed", context=context)
+def _play_and_record(bag: Path, name: str, context, expected: int) -> list[int]:
+    """Play ``bag`` at 10x with a player node ``name``; the header stamps (ns) a subscriber received.
+    Asserts that the player published ``expected`` clouds and that they all arrived."""
+    recorder_node = rclpy.create_node(f"{name}_probe", context=context)
+    player = rclpy.create_node(name, context=context)
     recorder = TopicRecorder(recorder_node, {"/points": "sensor_msgs/msg/PointCloud2"})
     with BackgroundSpinner([recorder_node], context=context):
-        assert play(bag, player, PlayOptions(rate=10.0, wait_for_subscribers_s=10.0)) == 3
-        assert wait_until(lambda: len(recorder.messages("/points")) == 3, 10.0)
+        assert play(bag, player, PlayOptions(rate=10.0, wait_for_subscribers_s=10.0)) == expected
+        assert wait_until(lambda: len(recorder.messages("/points")) == expected, 10.0)
     received = [stamp_ns_of(c.header) for c in recorder.messages("/points")]
     player.destroy_node()
     recorder_node.destroy_node()
-    assert received == [stamps[0], stamps[2], stamps[3]]
+    return received
+
+
+def test_a_malformed_cloud_is_skipped_and_playback_goes_on(tmp_path: Path, context) -> None:
+    bag = tmp_path / "bag"
+    stamps = write_drive_bag(bag, num_scans=4, malformed={1})
+    assert _play_and_record(bag, "dbenet_play_malformed", context, expected=3) == [stamps[0], stamps[2], stamps[3]]
 
 
 def test_a_bag_cut_short_is_played_up_to_the_cut(tmp_path: Path, context) -> None:
@@ -97,16 +103,7 @@ def test_a_bag_cut_short_is_played_up_to_the_cut(tmp_path: Path, context) -> Non
     stamps = write_drive_bag(bag, num_scans=5)
     (mcap,) = bag.glob("*.mcap")
     os.truncate(mcap, int(mcap.stat().st_size * 0.7))
-    recorder_node = rclpy.create_node("dbenet_play_cut_probe", context=context)
-    player = rclpy.create_node("dbenet_play_cut", context=context)
-    recorder = TopicRecorder(recorder_node, {"/points": "sensor_msgs/msg/PointCloud2"})
-    with BackgroundSpinner([recorder_node], context=context):
-        assert play(bag, player, PlayOptions(rate=10.0, wait_for_subscribers_s=10.0)) == 3
-        assert wait_until(lambda: len(recorder.messages("/points")) == 3, 10.0)
-    received = [stamp_ns_of(c.header) for c in recorder.messages("/points")]
-    player.destroy_node()
-    recorder_node.destroy_node()
-    assert received == stamps[:3]
+    assert _play_and_record(bag, "dbenet_play_cut", context, expected=3) == stamps[:3]
 
 
 def test_parse_remaps_rejects_malformed_entries(capsys) -> None:

@@ -2,25 +2,29 @@
 ceilings on the rotation / translation error, with each pair's preset and RANSAC only (no ICP).
 
 The limits below were measured with ``scripts/measure_shipped_weights.py`` (2026-12-17 on 2 CPU cores,
-seed 0; indoor.safetensors sha256 45fdc35e9580a088... of commit 9e6668e, outdoor.safetensors
-3f13fb2b629958a9... of 2c57ac6) and set with a margin of 2-3x. When the weights change, run
-that script, put the new figures here with the date and the commit, and say them in the commit
-message. The figures each pair measured (IR, RE deg, TE m; untrained = a random-init network of
-the same configuration, ``--untrained``):
+seed 0) and set with a margin of 2-3x. Indoor: indoor.safetensors sha256 45fdc35e9580a088... of commit
+9e6668e. Outdoor: 269e0fcf3dd7faee..., the fine-tuned model of 2026-12-17 (step 2300) (docs/MODELS.md); its
+predecessor (3f13fb2b629958a9..., commit 2c57ac6) is in the "previous" column. When the weights
+change, run that script, put the new figures here with the date and the commit, and say them in
+the commit message. The figures each pair measured (IR, RE deg, TE m; untrained = a random-init
+network of the same configuration, ``--untrained``):
 
-    pair                  shipped                  untrained
-    geotransformer_demo   0.0505  3.96  0.019      0.0155  18.6   0.84
-    redkitchen_5_to_0     0.0589  3.70  0.061      0.0110  17.3   1.33
-    kitti_1_to_0          0.4032  0.196 0.069      0.1285   4.02  0.97
-    hilti_21_to_20        0.0793  14.0  0.36       0.0573  14.0   0.36   (both: RANSAC fails, identity)
-    hilti_25_to_24        0.0519  15.2  2.04       0.0447  15.2   2.04
-    hilti_29_to_28        0.0987  5.51  1.07       0.0324  20.0   2.13
+    pair                  shipped                  previous outdoor         untrained
+    geotransformer_demo   0.0509  1.33  0.021                               0.0155  18.6   0.84
+    redkitchen_5_to_0     0.0499  2.40  0.052                               0.0110  17.3   1.33
+    kitti_1_to_0          0.5181  0.397 0.045      0.4032  0.196 0.069      0.1285   4.02  0.97
+    hilti_21_to_20        0.3069  1.13  0.116      0.0793  14.0  0.36       0.0573  14.0   0.36
+    hilti_25_to_24        0.1619  1.04  0.227      0.0519  15.2  2.04       0.0447  15.2   2.04
+    hilti_29_to_28        0.0886  20.0  1.55       0.0987  5.51  1.07       0.0324  20.0   2.13
+
+(The indoor figures changed from 0.0505 / 3.96 / 0.019 and 0.0589 / 3.70 / 0.061 with the same
+weights when clouds began to be described about a grid-aligned centre, commit e455d05.)
 
 RANSAC seeds 1-4 gave 0.75-3.9 deg / 2-5 cm (geotransformer), 1.3-10.5 deg / 5-46 cm (redkitchen:
 seeds 1 and 2 fail) and 0.09-0.31 deg / 3-13 cm (KITTI); the test uses the presets' seed 0.
 
-Untrained weights fail all four non-xfail tests (IR 0.0155 / 0.0110 / 0.1285 / Hilti mean 0.045 under
-floors 0.025 / 0.029 / 0.20 / 0.06). Run another checkpoint under these tests the same way:
+Untrained weights fail every non-xfail limit test (IR 0.0155 / 0.0110 / 0.1285 / 0.0573 / 0.0447 / Hilti mean
+0.045 under floors 0.025 / 0.029 / 0.26 / 0.15 / 0.08 / 0.09). Run another checkpoint under these tests the same way:
 ``DBENET_TEST_MODEL_INDOOR=path.safetensors DBENET_TEST_MODEL_OUTDOOR=path.safetensors pytest test/test_shipped_weights.py``.
 """
 
@@ -35,17 +39,20 @@ from shipped_weights_pairs import PAIRS, FeatureCache, measure
 LIMITS = {
     "geotransformer_demo": (0.025, 8.0, 0.06),
     "redkitchen_5_to_0": (0.029, 8.0, 0.15),
-    "kitti_1_to_0": (0.20, 0.5, 0.15),
+    "kitti_1_to_0": (0.26, 0.8, 0.15),
+    "hilti_21_to_20": (0.15, 2.3, 0.25),
+    "hilti_25_to_24": (0.08, 2.1, 0.46),
 }
-# The shipped outdoor model does not register the Hilti keyframes without ICP (RANSAC keeps the
-# identity; FPFH with the same settings reaches 0.74-0.91 deg / 11-14 cm on them); its inlier ratio
-# is still above an untrained network's (mean 0.077 against 0.045).
-HILTI_MEAN_INLIER_RATIO_FLOOR = 0.06
+# The shipped outdoor model registers two of the three Hilti pairs without ICP (FPFH with the same
+# settings reaches 0.74-0.91 deg / 11-14 cm on all three); its inlier ratio on them is well above
+# an untrained network's (mean 0.186 against 0.045; the previous model's 0.077).
+HILTI_MEAN_INLIER_RATIO_FLOOR = 0.09
 # What "registered" means for the Hilti pairs until ceilings are measured (xfail until then).
 HILTI_SUCCESS = (5.0, 0.5)
 
 PAIR_BY_NAME = {pair.name: pair for pair in PAIRS}
 HILTI_PAIRS = [pair.name for pair in PAIRS if pair.name.startswith("hilti_")]
+HILTI_UNREGISTERED = [name for name in HILTI_PAIRS if name not in LIMITS]
 
 
 @pytest.fixture(scope="module")
@@ -79,10 +86,10 @@ def test_shipped_outdoor_weights_match_hilti_keyframes_better_than_chance(figure
     assert np.mean(ratios) >= HILTI_MEAN_INLIER_RATIO_FLOOR, f"Hilti IR {np.round(ratios, 4).tolist()}"
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped outdoor model does not register the Hilti keyframes without "
-                   "ICP yet; when this passes, measure the ceilings (scripts/measure_shipped_weights.py) and move "
+@pytest.mark.xfail(strict=True, reason="the shipped outdoor model does not register these Hilti keyframes without "
+                   "ICP yet; when one passes, measure the ceilings (scripts/measure_shipped_weights.py) and move "
                    "the pairs into LIMITS")
-@pytest.mark.parametrize("name", HILTI_PAIRS)
+@pytest.mark.parametrize("name", HILTI_UNREGISTERED)
 def test_shipped_outdoor_weights_register_hilti_keyframes(figures, name):
     got = figures(name)
     assert got.rotation_error_deg <= HILTI_SUCCESS[0] and got.translation_error_m <= HILTI_SUCCESS[1]

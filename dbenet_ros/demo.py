@@ -63,14 +63,16 @@ def make_drive_bag(out_dir: Path, num_scans: int, seed: int) -> tuple[Path, np.n
 
 def write_drive_bag(drive: Any, out_dir: Path) -> tuple[Path, np.ndarray, np.ndarray]:
     """A :class:`~dbenet_core.synthetic.Drive` -> ``out_dir/kitti`` (KITTI layout) -> rosbag2
-    ``out_dir/drive_bag`` (replaced); returns (bag, header stamps ns, ground-truth poses T_first_velo)."""
+    ``out_dir/drive_bag`` (both replaced: a second demo run starts afresh); returns (bag, header
+    stamps ns, ground-truth poses T_first_velo)."""
     from dbenet_core.synthetic import write_kitti_sequence
     from msg_tools.kitti2bag import convert
 
-    sequence = write_kitti_sequence(drive, out_dir / "kitti")
-    bag = out_dir / "drive_bag"
-    if bag.exists():
-        shutil.rmtree(bag)
+    kitti, bag = out_dir / "kitti", out_dir / "drive_bag"
+    for earlier in (kitti, bag):
+        if earlier.exists():
+            shutil.rmtree(earlier)
+    sequence = write_kitti_sequence(drive, kitti)
     convert(sequence, bag)
     stamps = np.round(sequence.times * 1e9).astype(np.int64)
     return bag, stamps, sequence.poses_velo

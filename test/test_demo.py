@@ -33,3 +33,12 @@ def test_demo_stops_with_a_reason_when_the_shipped_weights_are_unusable(damaged_
 def test_the_shipped_weights_load_for_the_demo():
     assert demo.weights_problem("dbenet", "outdoor") is None and demo.weights_problem("dbenet", "indoor") is None
     assert demo.weights_problem("fpfh", "outdoor") is None
+
+
+def test_a_second_demo_run_replaces_the_first_runs_drive(tmp_path):
+    from dbenet_core.synthetic import generate_drive
+
+    first = demo.write_drive_bag(generate_drive(num_scans=3, seed=0), tmp_path)
+    bag, stamps, poses = demo.write_drive_bag(generate_drive(num_scans=2, seed=1), tmp_path)
+    assert bag == first[0] and len(stamps) == len(poses) == 2
+    assert len(list((tmp_path / "kitti" / "sequences" / "00" / "velodyne").glob("*.bin"))) == 2

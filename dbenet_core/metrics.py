@@ -29,6 +29,12 @@ KITTI_MAX_RTE = 2.0
 KITTI_MAX_RRE_DEG = 5.0
 PAIR_MAX_ROTATION_DEG = 15.0
 PAIR_MAX_TRANSLATION = 0.3
+SUCCESS_LIMITS = {"indoor": (PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION), "outdoor": (KITTI_MAX_RRE_DEG, KITTI_MAX_RTE)}
+"""Per preset, (max rotation error deg, max translation error m) of a successful registration: the
+usual 3DMatch pose check indoors, KITTI's RRE / RTE outdoors."""
+MATCH_INLIER_DISTANCE = {"indoor": INLIER_DISTANCE, "outdoor": 1.2}
+"""Per preset, the match inlier distance in metres: the 3DMatch 10 cm indoors; 4 x the 0.3 m voxel
+outdoors, as in training validation."""
 
 
 def inlier_ratio(

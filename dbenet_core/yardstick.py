@@ -39,11 +39,10 @@ from tqdm import tqdm
 from dbenet_core.config import DescriptorConfig, RegistrationConfig, preset
 from dbenet_core.features import set_torch_threads
 from dbenet_core.geometry import transform_errors, transform_points
+from dbenet_core.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
 
 GROUP_SETTING = {"3dmatch": "indoor", "kinect": "indoor", "kitti": "outdoor", "hilti": "outdoor"}
-SUCCESS_LIMITS = {"indoor": (15.0, 0.3), "outdoor": (5.0, 2.0)}
 PRECISE_LIMITS = (1.0, 0.3)
-INLIER_DISTANCE = {"indoor": 0.10, "outdoor": 1.2}
 LIDAR_MAX_SHIFT_M = 5.0
 HILTI_TEST_FRAMES = range(20, 30)
 HILTI_GAPS = (1, 2, 4)
@@ -169,14 +168,6 @@ def random_pose(setting: str, source: np.ndarray, rng: np.random.Generator) -> n
     return T
 
 
-def _inlier_ratio(result, T_target_source: np.ndarray, distance: float) -> float:
-    source_matched, target_matched = result.matched_points()
-    if len(source_matched) == 0:
-        return 0.0
-    residual = np.linalg.norm(transform_points(source_matched, T_target_source) - target_matched, axis=1)
-    return float(np.mean(residual < distance))
-
-
 def run_trials(pairs: list[RealPair], descriptors: dict[str, dict[str, RegistrationConfig]], poses: int,
                seed: int = 0, progress: bool = True) -> list[Trial]:
     """Register every pair at its recorded pose (pose 0) and at ``poses`` random ones with each
@@ -206,7 +197,7 @@ def run_trials(pairs: list[RealPair], descriptors: dict[str, dict[str, Registrat
                     pair.group, pair.name, pose, label, bool(result.accepted),
                     rotation_error < max_rotation and translation_error < max_translation,
                     rotation_error < PRECISE_LIMITS[0] and translation_error < PRECISE_LIMITS[1],
-                    _inlier_ratio(result, truth, INLIER_DISTANCE[setting]), rotation_error, translation_error, seconds))
+                    inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[setting]), rotation_error, translation_error, seconds))
                 bar.update()
     bar.close()
     return trials

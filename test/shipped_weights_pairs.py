@@ -5,7 +5,7 @@ Used by test/test_shipped_weights.py (floors and ceilings) and scripts/measure_s
 preset (or the checkpoint in ``$DBENET_TEST_MODEL_<PRESET>``, e.g. an untrained one), RANSAC only
 (no ICP: refinement rescues a bad descriptor from the identity on consecutive scans) and the
 preset's seeds. Figures: ``inlier_ratio`` = fraction of the correspondences RANSAC received whose
-source point, mapped by the ground truth, lies within ``INLIER_DISTANCE`` of its target point
+source point, mapped by the ground truth, lies within ``MATCH_INLIER_DISTANCE`` of its target point
 (10 cm indoors, 1.2 m = 4 voxels outdoors, as in dbenet_core.training.model_report); rotation
 error (deg) and translation error (m) of the RANSAC estimate against the ground truth.
 
@@ -23,9 +23,8 @@ import numpy as np
 from dbenet_core.config import DescriptorConfig, RefineConfig, RegistrationConfig, preset
 from dbenet_core.geometry import invert_transform, transform_errors
 from dbenet_core.io import read_points, read_transform
-from dbenet_core.metrics import inlier_ratio
+from dbenet_core.metrics import MATCH_INLIER_DISTANCE, inlier_ratio
 from dbenet_core.registration import Features, compute_features, register_features
-from dbenet_core.training.model_report import INLIER_DISTANCE
 
 HILTI = "train/hilti_os0"
 HILTI_TEST_FRAMES = range(20, 30)
@@ -117,6 +116,6 @@ def measure(pair: RealPair, cache: FeatureCache) -> PairFigures:
     truth = truth_of(pair, cache.root)
     result = register_features(cache.features(pair.source, pair.preset), cache.features(pair.target, pair.preset), config)
     rotation_error, translation_error = transform_errors(result.transformation, truth)
-    ratio = inlier_ratio(*result.matched_points(), truth, INLIER_DISTANCE[pair.preset])
+    ratio = inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[pair.preset])
     return PairFigures(pair.name, config.descriptor.model, ratio, rotation_error, translation_error,
                        result.num_inliers, result.accepted)

@@ -25,10 +25,9 @@ from tqdm import tqdm
 
 from dbenet_core.config import RefineConfig, RegistrationConfig
 from dbenet_core.geometry import invert_transform, transform_errors, transform_points
-from dbenet_core.metrics import absolute_trajectory_error, inlier_ratio
+from dbenet_core.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, absolute_trajectory_error, inlier_ratio
 from dbenet_core.odometry import Odometry
 from dbenet_core.registration import register
-from dbenet_core.training.model_report import INLIER_DISTANCE, SUCCESS_LIMITS
 from dbenet_core.training.adapt_inputs import BagScans
 from dbenet_core.training.pseudo_poses import LEARNED_ODOMETRY, CheckedPair, PseudoTrajectory
 
@@ -69,7 +68,7 @@ def evaluate_model(scans: BagScans, pairs: list[CheckedPair], trajectory: Pseudo
         move = random_pose(source, setting, rng)
         truth = pair.T_target_source @ invert_transform(move)
         result = register(transform_points(source, move), points[pair.target], config)
-        ratios.append(inlier_ratio(*result.matched_points(), truth, INLIER_DISTANCE[setting])
+        ratios.append(inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[setting])
                       if result.num_correspondences else 0.0)
         rotation, translation = transform_errors(result.transformation, truth)
         successes.append(bool(result.accepted and rotation < max_rotation and translation < max_translation))

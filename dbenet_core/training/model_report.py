@@ -29,7 +29,7 @@ from dbenet_core.datasets.training_pairs import AugmentConfig, kitti_dataset, th
 from dbenet_core.geometry import transform_errors
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.matching import match_features
-from dbenet_core.metrics import FMR_INLIER_RATIO, inlier_ratio
+from dbenet_core.metrics import FMR_INLIER_RATIO, MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
 from dbenet_core.registration import compute_features, register_features
 
 REAL_PAIRS = {
@@ -39,11 +39,6 @@ REAL_PAIRS = {
     ],
     "outdoor": [("kitti/seq00_000000_000001", "000001.bin", "000000.bin", "T_velo1_to_velo0.txt")],
 }
-# A registration succeeds when RE < 15 deg and TE < 0.3 m indoors (the usual 3DMatch pose check),
-# and under KITTI's RRE < 5 deg, RTE < 2 m outdoors.
-SUCCESS_LIMITS = {"indoor": (15.0, 0.3), "outdoor": (5.0, 2.0)}
-# Match inlier distance: the 3DMatch 10 cm indoors; 4 x voxel (1.2 m) outdoors, as in training validation.
-INLIER_DISTANCE = {"indoor": 0.10, "outdoor": 1.2}
 
 
 @dataclass
@@ -71,7 +66,7 @@ def evaluate_pair(name: str, source: np.ndarray, target: np.ndarray, T_target_so
     target_features = compute_features(target, config, "target")
     rows, cols = match_features(source_features.descriptors, target_features.descriptors, mutual=True)
     ratio = inlier_ratio(source_features.keypoints[rows], target_features.keypoints[cols], T_target_source,
-                         INLIER_DISTANCE[setting])
+                         MATCH_INLIER_DISTANCE[setting])
     result = register_features(source_features, target_features, config)
     rotation_error, translation_error = transform_errors(result.transformation, T_target_source)
     max_rotation, max_translation = SUCCESS_LIMITS[setting]

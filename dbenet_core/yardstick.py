@@ -289,11 +289,22 @@ def descriptor_configs(models: dict[str, str | None], threads: int | None = None
     return configs
 
 
+def _pose_count(text: str) -> int:
+    """``--poses``: a whole number >= 0 (0 registers each pair at its recorded pose only)."""
+    try:
+        count = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}") from None
+    if count < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {count}")
+    return count
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``dbenet eval real``."""
     parser.add_argument("--shared-data", type=Path, default=Path("../shared/data"), help="the real data folder")
     parser.add_argument("--groups", nargs="+", choices=sorted(GROUP_SETTING), default=list(GROUP_SETTING))
-    parser.add_argument("--poses", type=int, default=10, help="random poses per pair, besides the recorded one")
+    parser.add_argument("--poses", type=_pose_count, default=10, help="random poses per pair, besides the recorded one")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--indoor-model", help="checkpoint for the indoor groups (default: the shipped 'indoor')")
     parser.add_argument("--outdoor-model", help="checkpoint for the LiDAR groups (default: the shipped 'outdoor')")

@@ -76,6 +76,12 @@ def test_eval_real_registers_the_kitti_pair_with_fpfh_at_a_random_pose(tmp_path)
     assert "| kitti | fpfh |" in (tmp_path / "yardstick.md").read_text()
 
 
+@pytest.mark.parametrize("count", ["-1", "two"])
+def test_eval_real_refuses_a_pose_count_that_is_not_a_whole_number(count, capsys):
+    assert dbenet(["eval", "real", "--poses", count, "--quiet"]) == 2
+    assert "--poses" in capsys.readouterr().err
+
+
 def test_eval_real_without_the_data_folder_is_bad_input(tmp_path, capsys):
     assert dbenet(["eval", "real", "--shared-data", str(tmp_path / "absent"), "--quiet"]) == 2
     assert "absent" in capsys.readouterr().err

@@ -116,6 +116,7 @@ def ten_scan_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_ctrl_c_mid_run_stops_after_the_cloud_in_progress_and_writes_the_outputs(ten_scan_bag: Path, tmp_path: Path,
                                                                                  capsys) -> None:
     out = tmp_path / "out"
+    handler_before = signal.getsignal(signal.SIGINT)  # not always Python's default: earlier tests start rclpy
     timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
     try:
@@ -126,7 +127,7 @@ def test_ctrl_c_mid_run_stops_after_the_cloud_in_progress_and_writes_the_outputs
     metrics = json.loads((out / "metrics.json").read_text())
     assert 1 <= metrics["counts"]["frames"] < 10 and metrics["stopped"].startswith("interrupted")
     assert_outputs_written(out, poses=len(np.loadtxt(out / "trajectory_tum.txt", ndmin=2)))
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, "the handler is restored"
+    assert signal.getsignal(signal.SIGINT) is handler_before, "the handler is restored"
 
 
 def test_sigterm_mid_run_closes_the_bag_and_writes_the_outputs_without_a_traceback(ten_scan_bag: Path,

@@ -59,6 +59,9 @@ class DescriptorConfig:
     :func:`~dbenet_core.features.set_torch_threads`. None leaves torch's setting (one per core).
     Where other processes share the cores, as on a robot's computer, 1 is the robust choice
     (docs/benchmarks/threads.md).
+
+    ``fpfh_weight``: share of FPFH in the ``dbenet`` descriptor (see
+    :class:`dbenet_core.model.config.ModelConfig`); None takes the model's, 0 is the network alone.
     """
 
     name: DescriptorName = "dbenet"
@@ -69,9 +72,12 @@ class DescriptorConfig:
     fpfh_feature_radius_factor: float = 5.0
     fpfh_max_nn_normal: int = 30
     fpfh_max_nn_feature: int = 100
+    fpfh_weight: float | None = None
 
     def __post_init__(self) -> None:
         _check_optional_count("descriptor.threads", self.threads)
+        if self.fpfh_weight is not None and not 0.0 <= self.fpfh_weight < 1.0:
+            raise ConfigError(f"descriptor.fpfh_weight must be None or in [0, 1), got {self.fpfh_weight!r}")
 
 
 @dataclass

@@ -15,7 +15,7 @@ import numpy as np
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.errors import InputError
-from dbenet_core.geometry import estimate_normals, voxel_downsample
+from dbenet_core.geometry import estimate_normals, to_open3d, voxel_downsample
 
 Descriptor = Callable[[np.ndarray, RegistrationConfig, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -48,32 +48,61 @@ def describe(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarr
     return np.ascontiguousarray(keypoints, dtype=np.float32), np.ascontiguousarray(descriptors, dtype=np.float32)
 
 
-@register_descriptor("fpfh")
-def fpfh_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """33-d FPFH on the voxel-downsampled cloud, normals facing ``viewpoint``; normal / feature radii
-    are the config factors x voxel (m)."""
+def fpfh_at(cloud, config: RegistrationConfig, viewpoint: np.ndarray) -> np.ndarray:
+    """33-d FPFH ``[M, 33]`` float64 of every point of an Open3D ``cloud`` (normals estimated in
+    place, facing ``viewpoint``); normal / feature radii are the config factors x voxel (m)."""
     import open3d as o3d
 
     voxel = config.voxel_size
     options = config.descriptor
-    cloud = voxel_downsample(points, voxel)
     estimate_normals(cloud, options.fpfh_normal_radius_factor * voxel, options.fpfh_max_nn_normal, viewpoint)
     search = o3d.geometry.KDTreeSearchParamHybrid(
         radius=options.fpfh_feature_radius_factor * voxel, max_nn=options.fpfh_max_nn_feature
     )
-    fpfh = o3d.pipelines.registration.compute_fpfh_feature(cloud, search)
-    return np.asarray(cloud.points), np.asarray(fpfh.data).T
+    return np.asarray(o3d.pipelines.registration.compute_fpfh_feature(cloud, search).data).T
+
+
+@register_descriptor("fpfh")
+def fpfh_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """33-d FPFH on the voxel-downsampled cloud, normals facing ``viewpoint``."""
+    cloud = voxel_downsample(points, config.voxel_size)
+    return np.asarray(cloud.points), fpfh_at(cloud, config, viewpoint)
+
+
+def fpfh_part(fpfh: np.ndarray, weight: float) -> np.ndarray:
+    """The FPFH columns of a fused descriptor: ``weight * FPFH / |FPFH|`` row by row (an all-zero
+    FPFH row, a point without neighbours, stays zero); float32."""
+    norms = np.linalg.norm(fpfh, axis=1, keepdims=True)
+    return (weight * np.divide(fpfh, norms, out=np.zeros_like(fpfh), where=norms > 0)).astype(np.float32)
+
+
+def network_scale(weight: float) -> float:
+    """Factor of the network's columns in a fused descriptor, so that rows stay unit length."""
+    return float(np.sqrt(1.0 - weight**2))
+
+
+def fuse_descriptors(network: np.ndarray, fpfh: np.ndarray, weight: float) -> np.ndarray:
+    """``[w * FPFH / |FPFH|, sqrt(1 - w^2) * network]`` row by row, float32: unit rows when the
+    network's are and the FPFH row is not all zero."""
+    return np.concatenate([fpfh_part(fpfh, weight), network_scale(weight) * network], axis=1).astype(np.float32)
 
 
 @register_descriptor("dbenet")
 def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """32-d DBENet descriptors, one per voxel, from the model named (or checkpoint path) in the config
-    (the network uses no normals: ``viewpoint`` is not needed)."""
+    """DBENet descriptors, one per voxel, from the model named (or checkpoint path) in the config:
+    the network's 32-d unit descriptors, fused with FPFH at the same keypoints (normals facing
+    ``viewpoint``) when the FPFH weight (the config's, else the model's) is above 0."""
     try:
         from dbenet_core.model.inference import extract_features
     except ImportError as error:
         raise DescriptorError(f"descriptor 'dbenet' is unavailable: the network does not import ({error})") from error
-    return extract_features(descriptor_model(config), np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size)
+    model = descriptor_model(config)
+    keypoints, network = extract_features(model, np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size)
+    weight = config.descriptor.fpfh_weight
+    weight = model.config.fpfh_weight if weight is None else weight
+    if weight == 0.0:
+        return keypoints, network
+    return keypoints, fuse_descriptors(network, fpfh_at(to_open3d(keypoints), config, viewpoint), weight)
 
 
 def descriptor_model(config: RegistrationConfig):

@@ -279,12 +279,15 @@ def _ratio(value: float, reference: float) -> str:
 
 def descriptor_configs(models: dict[str, str | None], threads: int | None = None) -> dict[str, dict[str, RegistrationConfig]]:
     """label -> {setting: preset config}: ``dbenet`` with the shipped model of each preset unless a
-    checkpoint is given (``models['indoor' | 'outdoor']``), and ``fpfh``."""
-    configs: dict[str, dict[str, RegistrationConfig]] = {"dbenet": {}, "fpfh": {}}
+    checkpoint is given (``models['indoor' | 'outdoor']``) and its own FPFH weight, ``network`` the
+    same model's network alone (FPFH weight 0), and ``fpfh``."""
+    configs: dict[str, dict[str, RegistrationConfig]] = {"dbenet": {}, "network": {}, "fpfh": {}}
     for setting in ("indoor", "outdoor"):
         base = preset(setting)
-        configs["dbenet"][setting] = base.replace(descriptor=DescriptorConfig(
-            name="dbenet", model=models.get(setting) or base.descriptor.model, threads=threads))
+        model = models.get(setting) or base.descriptor.model
+        configs["dbenet"][setting] = base.replace(descriptor=DescriptorConfig(name="dbenet", model=model, threads=threads))
+        configs["network"][setting] = base.replace(descriptor=DescriptorConfig(
+            name="dbenet", model=model, threads=threads, fpfh_weight=0.0))
         configs["fpfh"][setting] = base.replace(descriptor=DescriptorConfig(name="fpfh", threads=threads))
     return configs
 
@@ -308,7 +311,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--indoor-model", help="checkpoint for the indoor groups (default: the shipped 'indoor')")
     parser.add_argument("--outdoor-model", help="checkpoint for the LiDAR groups (default: the shipped 'outdoor')")
-    parser.add_argument("--descriptors", nargs="+", choices=("dbenet", "fpfh"), default=["dbenet", "fpfh"])
+    parser.add_argument("--descriptors", nargs="+", choices=("dbenet", "network", "fpfh"), default=["dbenet", "fpfh"],
+                        help="dbenet: the model as shipped (fused with FPFH by its own weight); network: the same "
+                             "model's network alone; fpfh")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     parser.add_argument("--out", type=Path, help="folder for yardstick.json and yardstick.md")
     parser.add_argument("--walk", action="store_true",

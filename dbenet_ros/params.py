@@ -78,6 +78,14 @@ def _none_to_zero(field: int | None, voxel_size: float) -> int:
     return 0 if field is None else int(field)
 
 
+def _weight_or_none(value: float, voxel_size: float) -> float | None:
+    return float(value) if value >= 0 else None
+
+
+def _none_to_negative(field: float | None, voxel_size: float) -> float:
+    return -1.0 if field is None else float(field)
+
+
 def _to_tuple(value: Any, voxel_size: float) -> tuple[float, ...]:
     return tuple(float(item) for item in value)
 
@@ -121,6 +129,9 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     Spec("threads", "Torch threads of the network, the feature matching and RANSAC, set once at start-up "
          "(0: leave torch's setting, one per core by default)", "descriptor", "threads", (0, 1024),
          to_field=_count_or_none, from_field=_none_to_zero),
+    Spec("fpfh_weight", "Share of FPFH in the dbenet descriptor, in [0, 1) (0: the network alone; "
+         "-1: the model's own, recorded in its JSON)", "descriptor", "fpfh_weight", (-1.0, 0.999),
+         to_field=_weight_or_none, from_field=_none_to_negative),
     Spec("min_range", "Points closer than this to the sensor are dropped (metres)", "voxel", "min_range", (0.0, 1e4)),
     Spec("max_range", "Points farther than this from the sensor are dropped (metres, .inf: none)", "voxel",
          "max_range", (0.0, INF)),

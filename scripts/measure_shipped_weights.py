@@ -4,7 +4,8 @@
     .venv/bin/python scripts/measure_shipped_weights.py --untrained     # random-init nets of the same shape
     DBENET_TEST_MODEL_OUTDOOR=run/outdoor.safetensors .venv/bin/python scripts/measure_shipped_weights.py
 
-Prints one row per pair (inlier ratio of RANSAC's correspondences, rotation / translation error of
+``--fused`` adds one row per pair for the descriptor as shipped (the network fused with FPFH by the
+model's own weight; the rows without it are the network alone). Prints one row per pair (inlier ratio of RANSAC's correspondences, rotation / translation error of
 the RANSAC estimate, inliers) and the floors / ceilings that the measured values would suggest
 (``--margin``), to copy into the constants at the top of test/test_shipped_weights.py.
 """
@@ -43,6 +44,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--shared-data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--untrained", action="store_true", help="measure random-init networks of the same shape")
+    parser.add_argument("--fused", action="store_true",
+                        help="also measure each model's descriptor as shipped (fused with FPFH by its own weight)")
     parser.add_argument("--margin", type=float, default=2.0, help="factor for the suggested floors / ceilings")
     args = parser.parse_args()
     from dbenet_core.features import set_torch_threads
@@ -52,12 +55,13 @@ def main() -> int:
         if args.untrained:
             write_untrained(Path(folder))
         cache = FeatureCache(args.shared_data)
-        print(f"{'pair':22s} {'model':12s} {'IR':>7s} {'RE deg':>8s} {'TE m':>8s} {'inliers':>8s}  accepted  "
+        print(f"{'pair':22s} {'model':18s} {'IR':>7s} {'RE deg':>8s} {'TE m':>8s} {'inliers':>8s}  accepted  "
               f"| suggested IR floor, RE / TE ceilings (margin {args.margin})")
-        for pair in PAIRS:
+        for pair, fused in [(pair, False) for pair in PAIRS] + [(pair, True) for pair in PAIRS if args.fused]:
             began = time.perf_counter()
-            figures = measure(pair, cache)
-            print(f"{figures.name:22s} {Path(figures.model).stem:12s} {figures.inlier_ratio:7.4f} "
+            figures = measure(pair, cache, fused)
+            label = Path(figures.model).stem + (" fused" if fused else "")
+            print(f"{figures.name:22s} {label:18s} {figures.inlier_ratio:7.4f} "
                   f"{figures.rotation_error_deg:8.3f} {figures.translation_error_m:8.4f} {figures.num_inliers:8d}  "
                   f"{str(figures.accepted):8s}  | {figures.inlier_ratio / args.margin:.4f}, "
                   f"{figures.rotation_error_deg * args.margin:.2f} deg, {figures.translation_error_m * args.margin:.3f} m"

@@ -74,10 +74,11 @@ def model_of(preset_name: str) -> str:
     return os.environ.get(f"DBENET_TEST_MODEL_{preset_name.upper()}", preset_name)
 
 
-def ransac_config(preset_name: str) -> RegistrationConfig:
-    """The preset with the model under test and no ICP refinement."""
+def ransac_config(preset_name: str, fused: bool = False) -> RegistrationConfig:
+    """The preset with the model under test and no ICP refinement: its network alone (FPFH weight 0),
+    or, with ``fused``, its descriptor as registration uses it (the model's own FPFH weight)."""
     config = preset(preset_name)
-    descriptor = DescriptorConfig(name="dbenet", model=model_of(preset_name))
+    descriptor = DescriptorConfig(name="dbenet", model=model_of(preset_name), fpfh_weight=None if fused else 0.0)
     return config.replace(descriptor=descriptor, refine=RefineConfig(method="none"))
 
 
@@ -96,25 +97,27 @@ def truth_of(pair: RealPair, root: Path) -> np.ndarray:
 
 
 class FeatureCache:
-    """Features of each shared cloud under each preset, computed once."""
+    """Features of each shared cloud under each preset (network alone or fused), computed once."""
 
     def __init__(self, root: Path) -> None:
         self.root = root
-        self._features: dict[tuple[str, str], Features] = {}
+        self._features: dict[tuple[str, str, bool], Features] = {}
 
-    def features(self, path: str, preset_name: str) -> Features:
-        key = (path, preset_name)
+    def features(self, path: str, preset_name: str, fused: bool = False) -> Features:
+        key = (path, preset_name, fused)
         if key not in self._features:
             points = read_points(self.root / path)[:, :3]
-            self._features[key] = compute_features(points, ransac_config(preset_name), Path(path).name)
+            self._features[key] = compute_features(points, ransac_config(preset_name, fused), Path(path).name)
         return self._features[key]
 
 
-def measure(pair: RealPair, cache: FeatureCache) -> PairFigures:
-    """Register ``pair`` (RANSAC only) with the model under test and return its figures."""
-    config = ransac_config(pair.preset)
+def measure(pair: RealPair, cache: FeatureCache, fused: bool = False) -> PairFigures:
+    """Register ``pair`` (RANSAC only) with the model under test (its network alone, or with
+    ``fused`` its descriptor as shipped) and return its figures."""
+    config = ransac_config(pair.preset, fused)
     truth = truth_of(pair, cache.root)
-    result = register_features(cache.features(pair.source, pair.preset), cache.features(pair.target, pair.preset), config)
+    result = register_features(cache.features(pair.source, pair.preset, fused),
+                               cache.features(pair.target, pair.preset, fused), config)
     rotation_error, translation_error = transform_errors(result.transformation, truth)
     ratio = inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[pair.preset])
     return PairFigures(pair.name, config.descriptor.model, ratio, rotation_error, translation_error,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -346,3 +348,41 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, capsys):
                               str(tmp_path / "run"), "--steps", "1", "--no-progress"])
     assert main(args) == 2
     assert "no pair lists" in capsys.readouterr().err
+
+
+def test_a_model_with_an_fpfh_weight_trains_on_the_descriptor_registration_computes(tmp_path):
+    import json
+
+    from dbenet_core.config import preset
+    from dbenet_core.features import dbenet_features
+    from dbenet_core.model import prepare_batch
+    from dbenet_core.training.fused_descriptors import fpfh_settings, training_descriptors
+    from dbenet_core.training.trainer import TrainingError, build_datasets, train
+
+    result = train(_train_config(tmp_path, steps=2, fpfh_weight=0.5, val_root=tmp_path / "data", val_pairs=1))
+    assert json.loads(result.model_path.with_suffix(".json").read_text())["config"]["fpfh_weight"] == 0.5
+    pair = build_datasets(_train_config(tmp_path), 0.025)[0].sample(1, 3)
+    model = result.model.eval()
+    with torch.no_grad():
+        output = model(prepare_batch([pair.points0], model.config))
+    seen = training_descriptors(output, [pair.viewpoint0], model.config, fpfh_settings("indoor", model.config))
+    config = preset("indoor")
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(result.model_path)))
+    keypoints, registered = dbenet_features(pair.points0, config, pair.viewpoint0)
+    np.testing.assert_allclose(keypoints, output.points.numpy(), atol=1e-6)
+    assert registered.shape == tuple(seen.features.shape) == (len(keypoints), 65)
+    np.testing.assert_allclose(registered, seen.features.numpy(), atol=1e-5)
+    with pytest.raises(TrainingError, match="fpfh-weight"):
+        train(_train_config(tmp_path, "bad", fpfh_weight=1.0))
+
+
+def test_augmentation_moves_the_sensor_position_with_the_cloud(tmp_path):
+    from dbenet_core.training.trainer import build_datasets
+
+    train_set, _ = build_datasets(_train_config(tmp_path), 0.025)
+    pair = train_set.sample(0, 5)
+    raw = train_set._cloud(train_set.records[0].source0)
+    ranges = np.linalg.norm(pair.points0 - pair.viewpoint0, axis=1)
+    gap, _ = cKDTree(np.linalg.norm(raw, axis=1)[:, None]).query(ranges[:, None])
+    assert gap.max() < 1e-4, "every augmented point keeps its distance to the sensor"
+    assert np.linalg.norm(pair.viewpoint0) > 0.01, "the rotation about the centroid moved the sensor"

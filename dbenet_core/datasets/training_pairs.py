@@ -17,7 +17,7 @@ outdoors (``rotation="z"``, plus a tilt of up to ``LIDAR_TILT_DEG``: LiDAR scans
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Sequence
 
@@ -42,12 +42,16 @@ class TrainingDataError(InputError):
 
 @dataclass
 class TrainingPair:
-    """Two clouds and the ground truth ``T_1_0`` (4 x 4) mapping cloud-0 points into cloud 1's frame."""
+    """Two clouds and the ground truth ``T_1_0`` (4 x 4) mapping cloud-0 points into cloud 1's frame;
+    ``viewpoint0`` / ``viewpoint1``: where each cloud's sensor is in its frame (metres; the origin of
+    the raw cloud's frame, moved by the augmentation), which normals face (FPFH)."""
 
     points0: np.ndarray
     points1: np.ndarray
     T_1_0: np.ndarray
     name: str
+    viewpoint0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    viewpoint1: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass
@@ -120,7 +124,7 @@ def prepare_pair(points0: np.ndarray, points1: np.ndarray, T_1_0: np.ndarray, au
     R0 = _random_rotation(points0, augment.rotation, augment.max_rotation_deg, rng, augment.max_tilt_deg)
     R1 = _random_rotation(points1, augment.rotation, augment.max_rotation_deg, rng, augment.max_tilt_deg)
     T = R1 @ T_1_0 @ np.linalg.inv(R0)
-    return TrainingPair(transform_points(points0, R0), transform_points(points1, R1), T, name)
+    return TrainingPair(transform_points(points0, R0), transform_points(points1, R1), T, name, R0[:3, 3].copy(), R1[:3, 3].copy())
 
 
 def positive_pairs(points0: np.ndarray, points1: np.ndarray, T_1_0: np.ndarray, radius: float) -> np.ndarray:

@@ -30,6 +30,12 @@ class ModelConfig:
     dl_l = kp_first_subsampling_dl * 2**l with convolution radius kp_conv_radius * dl_l and kernel
     point extent kp_extent * dl_l; ``neighbor_limits`` holds one neighbour limit per KPConv layer.
     BatchNorm momenta follow torch's convention (as MinkowskiEngine passes them through).
+
+    ``fpfh_weight`` (w in [0, 1)) is the share of the hand-crafted branch in the descriptor the
+    registration uses: ``[w * FPFH / |FPFH|, sqrt(1 - w^2) * network]`` (unit length, 65-d), with
+    FPFH computed at the network's keypoints (:func:`dbenet_core.features.dbenet_features`). 0 is
+    the network alone: FCGF / IMFNet checkpoints import with 0. The weight belongs to the model
+    because it is chosen by measuring this network against FPFH (docs/MODELS.md).
     """
 
     variant: Variant = "dbenet"
@@ -46,8 +52,11 @@ class ModelConfig:
     kp_out_channels: int = 128
     attention_head_channels: int = 128
     feedforward_mult: int = 4
+    fpfh_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.fpfh_weight < 1.0:
+            raise ModelConfigError(f"fpfh_weight must be in [0, 1), got {self.fpfh_weight!r}")
         if self.variant not in VARIANTS:
             raise ModelConfigError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
         for name in ("voxel_size", "kp_first_subsampling_dl", "kp_conv_radius", "kp_extent"):

@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lambda_n of the hardest-contrastive loss (code 1.0, paper text 0.5)")
     parser.add_argument("--time-limit-min", type=float,
                         help="stop (checkpointed, resumable) after this many minutes")
+    parser.add_argument("--fpfh-weight", type=float,
+                        help="FPFH share of the trained model's descriptor, in [0, 1): the loss and the validation "
+                             "see the fused descriptor (default: the initial model's, 0 for a new network)")
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (cuda:LOCAL_RANK under torchrun)")
     parser.add_argument("--seed", type=int, default=0)
@@ -78,6 +81,7 @@ def config_from_args(args: argparse.Namespace):
         loss=ContrastiveLossConfig(negative_weight=args.negative_weight), threads=args.threads,
         seed=args.seed, device=device, progress=not args.no_progress,
         time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
+        fpfh_weight=args.fpfh_weight,
     )
 
 

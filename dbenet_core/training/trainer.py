@@ -42,6 +42,7 @@ from dbenet_core.errors import InputError
 from dbenet_core.matching import match_features
 from dbenet_core.metrics import feature_match_recall, inlier_ratio
 from dbenet_core.model import FREEZE_STRATEGIES, ModelConfig, build_model, prepare_batch
+from dbenet_core.training.fused_descriptors import fpfh_settings, training_descriptors
 from dbenet_core.training.loss import ContrastiveLossConfig, LossTerms, distillation_loss, hardest_contrastive_loss
 from dbenet_core.training.metrics_log import MetricsLog
 
@@ -66,7 +67,9 @@ class TrainConfig:
     ``batch`` is per process. ``init`` is an IMFNet / FCGF checkpoint (``init_kind`` imfnet / fcgf,
     through ``import_checkpoint``) or one of ours (``own``, ``.safetensors``). ``kd_teacher`` is a
     checkpoint of ours whose fused features teach the student's. ``val_inlier_factor`` x voxel is the
-    inlier distance of the validation FMR (4 x 0.025 m = the 3DMatch 10 cm).
+    inlier distance of the validation FMR (4 x 0.025 m = the 3DMatch 10 cm). ``fpfh_weight`` sets the
+    trained model's FPFH weight (its descriptor, trained and validated through the fusion); None keeps
+    the initial model's (0 for a new or imported network).
     """
 
     dataset: DatasetKind
@@ -102,6 +105,7 @@ class TrainConfig:
     device: str = "cpu"
     progress: bool = True
     time_limit_s: float | None = None
+    fpfh_weight: float | None = None
 
     def validate(self) -> None:
         """Raise :class:`TrainingError` naming the first inconsistent option."""
@@ -119,6 +123,8 @@ class TrainConfig:
             raise TrainingError("--freeze needs --init: freezing randomly initialised weights trains nothing useful")
         if self.optimizer not in ("sgd", "adam"):
             raise TrainingError(f"unknown optimizer {self.optimizer!r}; expected 'sgd' or 'adam'")
+        if self.fpfh_weight is not None and not 0.0 <= self.fpfh_weight < 1.0:
+            raise TrainingError(f"--fpfh-weight must be in [0, 1), got {self.fpfh_weight}")
         if self.kd_teacher is not None and self.variant != "dbenet":
             raise TrainingError("distillation compares fused features: it needs --variant dbenet")
 
@@ -206,6 +212,8 @@ def build_training_model(config: TrainConfig) -> tuple[torch.nn.Module, dict | N
         else:
             model, import_report = import_checkpoint(str(config.init), kind, model=build_model(model_config))
             report = {name: len(getattr(import_report, name)) for name in ("loaded", "missing", "unexpected", "mismatched")}
+    if config.fpfh_weight is not None:
+        model.config = dataclasses.replace(model.config, fpfh_weight=config.fpfh_weight)
     model.set_freeze(config.freeze)
     return model.to(config.device), report
 
@@ -274,11 +282,14 @@ def contrastive_terms(output, pairs: list[TrainingPair], radius: float, loss_con
 def _batch_loss(model, teacher, pairs: list[TrainingPair], config: TrainConfig, step: int) -> LossTerms:
     voxel_size = _unwrap(model).config.voxel_size
     clouds = [cloud for pair in pairs for cloud in (pair.points0, pair.points1)]
-    batch = prepare_batch(clouds, _unwrap(model).config).to(config.device)
+    model_config = _unwrap(model).config
+    batch = prepare_batch(clouds, model_config).to(config.device)
     output = model(batch)
+    viewpoints = [viewpoint for pair in pairs for viewpoint in (pair.viewpoint0, pair.viewpoint1)]
+    descriptors = training_descriptors(output, viewpoints, model_config, fpfh_settings(config.preset, model_config))
     generator = torch.Generator().manual_seed(config.seed * SEED_STRIDE + step)
-    positive, negative = contrastive_terms(output, pairs, config.positive_radius_factor * voxel_size, config.loss,
-                                           generator)
+    positive, negative = contrastive_terms(descriptors, pairs, config.positive_radius_factor * voxel_size,
+                                           config.loss, generator)
     distillation = positive.new_zeros(())
     if teacher is not None:
         with torch.no_grad():
@@ -295,10 +306,11 @@ def _unwrap(model) -> torch.nn.Module:
 
 @torch.no_grad()
 def evaluate_pairs(model: torch.nn.Module, dataset: PairDataset, count: int, inlier_distance: float,
-                   device: str = "cpu") -> dict:
+                   device: str = "cpu", preset_name: PresetName = "indoor") -> dict:
     """Feature-match recall over the first ``count`` pairs (epoch-0 augmentation) of ``dataset``.
 
-    Mutual nearest neighbours in feature space; a match is an inlier when the ground truth puts its two
+    Mutual nearest neighbours in feature space (the descriptors registration uses: fused with FPFH
+    at ``preset_name``'s radii when the model has an FPFH weight); a match is an inlier when the ground truth puts its two
     points within ``inlier_distance`` metres; a pair counts for FMR when > 5 % of its matches are inliers.
     """
     was_training = model.training
@@ -307,6 +319,8 @@ def evaluate_pairs(model: torch.nn.Module, dataset: PairDataset, count: int, inl
     for index in range(min(count, len(dataset))):
         pair = dataset.sample(index, 0)
         output = model(prepare_batch([pair.points0, pair.points1], model.config).to(device))
+        output = training_descriptors(output, [pair.viewpoint0, pair.viewpoint1], model.config,
+                                      fpfh_settings(preset_name, model.config))
         features0, points0 = (tensor.cpu().numpy() for tensor in _split_clouds(output, 0))
         features1, points1 = (tensor.cpu().numpy() for tensor in _split_clouds(output, 1))
         source, target = match_features(features0, features1, mutual=True)
@@ -427,7 +441,7 @@ def train(config: TrainConfig, datasets: tuple[PairDataset, PairDataset | None] 
 
 def _validate(model: torch.nn.Module, val_set: PairDataset, config: TrainConfig, log: MetricsLog, step: int) -> dict:
     validation = evaluate_pairs(model, val_set, config.val_pairs, config.val_inlier_factor * model.config.voxel_size,
-                                config.device)
+                                config.device, config.preset)
     log.add_validation({"step": step, **validation})
     return validation
 

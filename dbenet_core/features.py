@@ -89,15 +89,16 @@ def fuse_descriptors(network: np.ndarray, fpfh: np.ndarray, weight: float) -> np
 
 @register_descriptor("dbenet")
 def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """DBENet descriptors, one per voxel, from the model named (or checkpoint path) in the config:
-    the network's 32-d unit descriptors, fused with FPFH at the same keypoints (normals facing
+    """DBENet descriptors, one per voxel (keypoint: the voxel's centroid), from the model named (or
+    checkpoint path) in the config: the network's 32-d unit descriptors, fused with FPFH at the same keypoints (normals facing
     ``viewpoint``) when the FPFH weight (the config's, else the model's) is above 0."""
     try:
         from dbenet_core.model.inference import extract_features
     except ImportError as error:
         raise DescriptorError(f"descriptor 'dbenet' is unavailable: the network does not import ({error})") from error
     model = descriptor_model(config)
-    keypoints, network = extract_features(model, np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size)
+    keypoints, network = extract_features(model, np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size,
+                                          keypoints="centroid")
     weight = config.descriptor.fpfh_weight
     weight = model.config.fpfh_weight if weight is None else weight
     if weight == 0.0:

@@ -11,6 +11,7 @@ paths, and the note. Ship only weights that the real-data yardstick (``dbenet ev
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -26,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--from-model", type=Path, help="the model the run started from")
     parser.add_argument("--data", type=Path, action="append", default=[], help="training data root (repeatable)")
     parser.add_argument("--note", default="")
+    parser.add_argument("--fpfh-weight", type=float,
+                        help="the shipped descriptor's FPFH share (default: the checkpoint's), chosen by measurement")
     args = parser.parse_args(argv)
     record = json.loads(args.checkpoint.with_suffix(".json").read_text()).get("provenance", {})
     training = {key: value for key, value in record.get("training", {}).items()
@@ -33,7 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     provenance = {"step": record.get("step"), "training": training, "note": args.note,
                   "data": [fingerprint(root) for root in args.data],
                   "started_from": fingerprint(args.from_model) if args.from_model else None}
-    weights, _ = save_checkpoint(load_model(str(args.checkpoint)), WEIGHTS_DIR / args.name, provenance=provenance, fp16=True)
+    model = load_model(str(args.checkpoint))
+    if args.fpfh_weight is not None:
+        model.config = dataclasses.replace(model.config, fpfh_weight=args.fpfh_weight)
+    weights, _ = save_checkpoint(model, WEIGHTS_DIR / args.name, provenance=provenance, fp16=True)
     print(f"wrote {weights} ({weights.stat().st_size / 1e6:.1f} MB)")
     return 0
 

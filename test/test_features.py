@@ -94,3 +94,19 @@ def test_fuse_descriptors_keeps_zero_fpfh_rows_finite():
     fused = fuse_descriptors(network, fpfh, 0.6)
     assert np.isfinite(fused).all()
     np.testing.assert_allclose(np.linalg.norm(fused, axis=1), [0.8, 1.0], atol=1e-6)
+
+
+def test_registration_keypoints_are_the_voxel_centroids_of_the_points_the_network_describes(fused_checkpoint):
+    from dbenet_core.model.inference import extract_features
+
+    model = load_model(fused_checkpoint)
+    cloud = synthetic_terrain(count=6000)
+    first, described = extract_features(model, cloud, voxel_size=0.1)
+    centroids, same = extract_features(model, cloud, voxel_size=0.1, keypoints="centroid")
+    np.testing.assert_array_equal(described, same)
+    voxels = np.floor(cloud / 0.1).astype(np.int64)
+    _, inverse = np.unique(voxels, axis=0, return_inverse=True)
+    means = {tuple(voxels[np.flatnonzero(inverse == row)[0]]): cloud[inverse == row].mean(axis=0)
+             for row in range(inverse.max() + 1)}
+    np.testing.assert_allclose(centroids, [means[tuple(v)] for v in np.floor(first / 0.1).astype(np.int64)], atol=1e-5)
+    assert np.abs(centroids - first).max() > 0.01, "several points share a voxel: centroids differ from first points"

@@ -1,30 +1,43 @@
 """The shipped DBENet weights (dbenet_core/model/weights) on real pairs: floors on the inlier ratio,
 ceilings on the rotation / translation error, with each pair's preset and RANSAC only (no ICP).
 
-The limits below were measured with ``scripts/measure_shipped_weights.py`` (2026-12-17 on 2 CPU cores,
-seed 0) and set with a margin of 2-3x. Indoor: indoor.safetensors sha256 45fdc35e9580a088... of commit
-9e6668e. Outdoor: 269e0fcf3dd7faee..., the fine-tuned model of 2026-12-17 (step 2300) (docs/MODELS.md); its
-predecessor (3f13fb2b629958a9..., commit 2c57ac6) is in the "previous" column. When the weights
-change, run that script, put the new figures here with the date and the commit, and say them in
-the commit message. The figures each pair measured (IR, RE deg, TE m; untrained = a random-init
-network of the same configuration, ``--untrained``):
+Two things are under test: the network alone (FPFH weight 0: ``LIMITS``, ``HILTI_MEAN_INLIER_RATIO_FLOOR``)
+and the descriptor as registration uses it (the model's own FPFH weight, outdoor 0.9: ``FUSED_LIMITS``).
 
-    pair                  shipped                  previous outdoor         untrained
-    geotransformer_demo   0.0509  1.33  0.021                               0.0155  18.6   0.84
-    redkitchen_5_to_0     0.0499  2.40  0.052                               0.0110  17.3   1.33
-    kitti_1_to_0          0.5181  0.397 0.045      0.4032  0.196 0.069      0.1285   4.02  0.97
-    hilti_21_to_20        0.3069  1.13  0.116      0.0793  14.0  0.36       0.0573  14.0   0.36
-    hilti_25_to_24        0.1619  1.04  0.227      0.0519  15.2  2.04       0.0447  15.2   2.04
-    hilti_29_to_28        0.0886  20.0  1.55       0.0987  5.51  1.07       0.0324  20.0   2.13
+The limits below were measured with ``scripts/measure_shipped_weights.py --fused [--untrained]``
+(2026-12-17 on 2 CPU cores, seed 0). Network-alone limits are set with a margin of 2-3x; the fused
+floors halfway (in ratio) between the trained and the untrained fused figures, because FPFH alone
+carries an untrained network's fusion through every pair (a ceiling on the pose error cannot tell
+them apart; the inlier ratio can). Indoor: indoor.safetensors sha256 45fdc35e9580a088... of commit
+9e6668e (FPFH weight 0). Outdoor: 269e0fcf3dd7faee..., the fine-tuned model of 2026-12-17 (step 2300)
+(docs/MODELS.md), FPFH weight 0.9 since commit "outdoor fused". When the weights change, run that
+script, put the new figures here with the date and the commit, and say them in the commit message.
+The figures each pair measured (IR, RE deg, TE m; untrained = a random-init network of the same
+configuration, ``--untrained``); keypoints are voxel centroids since the same commit (the indoor
+fragments hold one point per voxel, so their figures did not move; the outdoor network-alone ones
+moved by under 1 %):
 
-(The indoor figures changed from 0.0505 / 3.96 / 0.019 and 0.0589 / 3.70 / 0.061 with the same
-weights when clouds began to be described about a grid-aligned centre, commit e455d05.)
+    network alone         shipped                  untrained
+    geotransformer_demo   0.0509  1.33  0.021      0.0132  140    4.13
+    redkitchen_5_to_0     0.0499  2.40  0.052      0.0180  62.1   1.17
+    kitti_1_to_0          0.5175  0.132 0.031      0.1279  3.96   0.97
+    hilti_21_to_20        0.3095  0.450 0.136      0.0565  14.0   0.80
+    hilti_25_to_24        0.1595  1.02  0.228      0.0447  15.2   2.39
+    hilti_29_to_28        0.0886  20.0  1.55       0.0305  20.0   1.55
+
+    fused (outdoor 0.9)   shipped                  untrained
+    kitti_1_to_0          0.5967  0.314 0.072      0.3529  0.253  0.032
+    hilti_21_to_20        0.5342  1.27  0.065      0.3146  0.295  0.054
+    hilti_25_to_24        0.3004  1.10  0.144      0.1779  0.996  0.047
+    hilti_29_to_28        0.2934  0.801 0.152      0.1938  0.772  0.100
 
 RANSAC seeds 1-4 gave 0.75-3.9 deg / 2-5 cm (geotransformer), 1.3-10.5 deg / 5-46 cm (redkitchen:
-seeds 1 and 2 fail) and 0.09-0.31 deg / 3-13 cm (KITTI); the test uses the presets' seed 0.
+seeds 1 and 2 fail) and 0.09-0.31 deg / 3-13 cm (KITTI) with the network alone; the test uses the
+presets' seed 0.
 
-Untrained weights fail every non-xfail limit test (IR 0.0155 / 0.0110 / 0.1285 / 0.0573 / 0.0447 / Hilti mean
-0.045 under floors 0.025 / 0.029 / 0.26 / 0.15 / 0.08 / 0.09). Run another checkpoint under these tests the same way:
+Untrained weights fail every non-xfail limit test (network alone: IR 0.0132 / 0.0180 / 0.1279 / 0.0565
+/ 0.0447 / Hilti mean 0.044 under floors 0.025 / 0.029 / 0.26 / 0.15 / 0.08 / 0.09; fused: 0.353 / 0.315 /
+0.178 / 0.194 under 0.46 / 0.41 / 0.23 / 0.24). Run another checkpoint under these tests the same way:
 ``DBENET_TEST_MODEL_INDOOR=path.safetensors DBENET_TEST_MODEL_OUTDOOR=path.safetensors pytest test/test_shipped_weights.py``.
 """
 
@@ -43,9 +56,17 @@ LIMITS = {
     "hilti_21_to_20": (0.15, 2.3, 0.25),
     "hilti_25_to_24": (0.08, 2.1, 0.46),
 }
-# The shipped outdoor model registers two of the three Hilti pairs without ICP (FPFH with the same
-# settings reaches 0.74-0.91 deg / 11-14 cm on all three); its inlier ratio on them is well above
-# an untrained network's (mean 0.186 against 0.045; the previous model's 0.077).
+# The descriptor as registration uses it (outdoor: fused with FPFH by the model's weight): pair ->
+# (inlier ratio floor, rotation ceiling deg, translation ceiling m); it registers all three Hilti pairs.
+FUSED_LIMITS = {
+    "kitti_1_to_0": (0.46, 0.8, 0.15),
+    "hilti_21_to_20": (0.41, 2.6, 0.15),
+    "hilti_25_to_24": (0.23, 2.2, 0.3),
+    "hilti_29_to_28": (0.24, 1.6, 0.31),
+}
+# The shipped outdoor network alone registers two of the three Hilti pairs without ICP (FPFH with the
+# same settings reaches 0.74-0.91 deg / 11-14 cm on all three); its inlier ratio on them is well above
+# an untrained network's (mean 0.186 against 0.044; the previous model's 0.077).
 HILTI_MEAN_INLIER_RATIO_FLOOR = 0.09
 # What "registered" means for the Hilti pairs until ceilings are measured (xfail until then).
 HILTI_SUCCESS = (5.0, 0.5)
@@ -62,10 +83,10 @@ def figures(shared_data, one_torch_thread):
     cache = FeatureCache(shared_data)
     measured = {}
 
-    def of(name: str):
-        if name not in measured:
-            measured[name] = measure(PAIR_BY_NAME[name], cache)
-        return measured[name]
+    def of(name: str, fused: bool = False):
+        if (name, fused) not in measured:
+            measured[name, fused] = measure(PAIR_BY_NAME[name], cache, fused)
+        return measured[name, fused]
 
     return of
 
@@ -79,6 +100,18 @@ def test_shipped_weights_register_the_real_pair_within_the_measured_limits(figur
     assert got.inlier_ratio >= floor, summary
     assert got.rotation_error_deg <= max_rotation_deg, summary
     assert got.translation_error_m <= max_translation, summary
+
+
+@pytest.mark.parametrize("name", sorted(FUSED_LIMITS))
+def test_the_shipped_descriptor_as_registration_uses_it_registers_the_real_pair(figures, name):
+    floor, max_rotation_deg, max_translation = FUSED_LIMITS[name]
+    got = figures(name, fused=True)
+    summary = (f"{name} fused, with {got.model}: IR {got.inlier_ratio:.4f} (floor {floor}), RE "
+               f"{got.rotation_error_deg:.2f} deg (ceiling {max_rotation_deg}), TE {got.translation_error_m:.3f} m "
+               f"(ceiling {max_translation})")
+    assert got.inlier_ratio >= floor and got.accepted, summary
+    assert got.rotation_error_deg <= max_rotation_deg and got.translation_error_m <= max_translation, summary
+    assert got.inlier_ratio > figures(name).inlier_ratio, "the fusion must add to the network alone"
 
 
 def test_shipped_outdoor_weights_match_hilti_keyframes_better_than_chance(figures):

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import torch
 
 from dbenet_core.model.dbenet import FCGF, ModelInputError, check_cloud, prepare_batch
+from dbenet_core.sparse import quantize
 
 
 def model_device(model: torch.nn.Module) -> torch.device:
@@ -13,10 +16,13 @@ def model_device(model: torch.nn.Module) -> torch.device:
     return next(model.parameters()).device
 
 
-def extract_features(model: FCGF, points: np.ndarray, voxel_size: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def extract_features(model: FCGF, points: np.ndarray, voxel_size: float | None = None,
+                     keypoints: Literal["first", "centroid"] = "first") -> tuple[np.ndarray, np.ndarray]:
     """Keypoints [M, 3] float32 (metres, the cloud's frame) and their descriptors [M, 32] float32.
 
-    ``points`` [N, 3] metres. One keypoint per voxel (its first input point). ``voxel_size``
+    ``points`` [N, 3] metres. One keypoint per voxel: its first input point (the point the network
+    saw, FCGF's convention) or, with ``keypoints="centroid"``, the mean of its input points (less
+    noisy: the registration's choice, docs/MODELS.md). ``voxel_size``
     (metres) defaults to the model's; another value runs the network on the cloud scaled by
     model voxel / ``voxel_size``, which is the same network at that voxel size (every length in
     the architecture is a multiple of the voxel), and returns keypoints in the original units.
@@ -34,5 +40,16 @@ def extract_features(model: FCGF, points: np.ndarray, voxel_size: float | None =
             features = model(batch.to(model_device(model))).features
     finally:
         model.train(was_training)
-    keypoints = np.asarray(points)[batch.source_indices.numpy()]
-    return keypoints.astype(np.float32), features.cpu().numpy().astype(np.float32)
+    if keypoints == "centroid":
+        _, inverse, _ = quantize(cloud, model.config.voxel_size)  # the voxels prepare_batch made, in its order
+        located = voxel_means(np.asarray(points, dtype=np.float64), inverse.numpy(), len(features))
+    else:
+        located = np.asarray(points)[batch.source_indices.numpy()]
+    return located.astype(np.float32), features.cpu().numpy().astype(np.float32)
+
+
+def voxel_means(points: np.ndarray, inverse: np.ndarray, count: int) -> np.ndarray:
+    """Mean ``[count, 3]`` of the ``points`` [N, 3] of each voxel (``inverse`` [N]: point -> voxel row)."""
+    sums = np.zeros((count, 3))
+    np.add.at(sums, inverse, points)
+    return sums / np.bincount(inverse, minlength=count)[:, None]

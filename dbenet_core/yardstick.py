@@ -120,8 +120,10 @@ def kinect_fragments(folder: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
     return fragments
 
 
-def load_pairs(shared_data: Path, groups: tuple[str, ...]) -> list[RealPair]:
-    """The real pairs of the chosen ``groups`` under ``shared_data`` (``../shared/data``)."""
+def load_pairs(shared_data: Path, groups: tuple[str, ...], hilti_frames: range = HILTI_TEST_FRAMES) -> list[RealPair]:
+    """The real pairs of the chosen ``groups`` under ``shared_data`` (``../shared/data``); the Hilti
+    pairs are made of ``hilti_frames`` (default the test keyframes 20-29; 0-19 are training data,
+    which only ``bench/fpfh_weight.py`` reads, to choose a model's FPFH weight)."""
     from dbenet_core.datasets.kitti import KittiSequence
     from dbenet_core.io import read_points, read_transform
 
@@ -145,9 +147,9 @@ def load_pairs(shared_data: Path, groups: tuple[str, ...]) -> list[RealPair]:
         sequence = KittiSequence.from_dir(folder, folder / "poses.txt")
         poses = sequence.poses_velo
         for gap in HILTI_GAPS:
-            for target in HILTI_TEST_FRAMES[::HILTI_TARGET_STRIDE]:
+            for target in hilti_frames[::HILTI_TARGET_STRIDE]:
                 source = target + gap
-                if source in HILTI_TEST_FRAMES:
+                if source in hilti_frames:
                     pairs.append(RealPair("hilti", f"{source:02d}->{target:02d}", sequence.scan(source)[:, :3],
                                           sequence.scan(target)[:, :3], np.linalg.inv(poses[target]) @ poses[source]))
     return pairs

@@ -363,13 +363,14 @@ def test_a_model_with_an_fpfh_weight_trains_on_the_descriptor_registration_compu
     assert json.loads(result.model_path.with_suffix(".json").read_text())["config"]["fpfh_weight"] == 0.5
     pair = build_datasets(_train_config(tmp_path), 0.025)[0].sample(1, 3)
     model = result.model.eval()
+    batch = prepare_batch([pair.points0], model.config)
     with torch.no_grad():
-        output = model(prepare_batch([pair.points0], model.config))
-    seen = training_descriptors(output, [pair.viewpoint0], model.config, fpfh_settings("indoor", model.config))
+        output = model(batch)
+    seen = training_descriptors(output, batch, [pair.viewpoint0], model.config, fpfh_settings("indoor", model.config))
     config = preset("indoor")
     config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(result.model_path)))
     keypoints, registered = dbenet_features(pair.points0, config, pair.viewpoint0)
-    np.testing.assert_allclose(keypoints, output.points.numpy(), atol=1e-6)
+    np.testing.assert_allclose(keypoints, batch.centroids, atol=1e-6)
     assert registered.shape == tuple(seen.features.shape) == (len(keypoints), 65)
     np.testing.assert_allclose(registered, seen.features.numpy(), atol=1e-5)
     with pytest.raises(TrainingError, match="fpfh-weight"):

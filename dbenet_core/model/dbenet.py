@@ -37,8 +37,9 @@ class ModelInput:
     """One batch of clouds, prepared on the CPU by :func:`prepare_batch`.
 
     ``coords`` [M, 4] int64 voxel sites (batch, x, y, z); ``points`` [M, 3] float32 metres, the
-    first input point of each voxel (cloud frame); ``batch`` [M] int64 cloud index;
-    ``source_indices`` [M] int64 the row of that point in the clouds concatenated;
+    first input point of each voxel (cloud frame); ``centroids`` [M, 3] float64 metres, the mean of
+    each voxel's input points (where registration puts its keypoints); ``batch`` [M] int64 cloud
+    index; ``source_indices`` [M] int64 the row of that point in the clouds concatenated;
     ``kpfcn`` the KPConv pyramid (None for the FCGF variant).
     """
 
@@ -48,11 +49,12 @@ class ModelInput:
     source_indices: Tensor
     num_clouds: int
     kpfcn: KPFCNInput | None = None
+    centroids: np.ndarray | None = None
 
     def to(self, device: torch.device | str) -> "ModelInput":
         return ModelInput(
             self.coords.to(device), self.points.to(device), self.batch.to(device), self.source_indices.to(device),
-            self.num_clouds, self.kpfcn.to(device) if self.kpfcn is not None else None,
+            self.num_clouds, self.kpfcn.to(device) if self.kpfcn is not None else None, self.centroids,
         )
 
 
@@ -88,14 +90,21 @@ def prepare_batch(clouds: Sequence[np.ndarray], config: ModelConfig) -> ModelInp
     arrays = [check_cloud(cloud, f"cloud {i}") for i, cloud in enumerate(clouds)]
     stacked = np.concatenate(arrays)
     batch_ids = np.repeat(np.arange(len(arrays)), [len(a) for a in arrays])
-    coords, _, first = quantize(stacked, config.voxel_size, batch=batch_ids)
+    coords, inverse, first = quantize(stacked, config.voxel_size, batch=batch_ids)
     kpfcn = None
     if config.variant == "dbenet":
         pyramid = build_pyramid(arrays, config.kp_first_subsampling_dl, config.neighbor_limits, config.kp_conv_radius)
         kpfcn = KPFCNInput.from_pyramid(pyramid)
     points = torch.as_tensor(stacked[first.numpy()], dtype=torch.float32)
     return ModelInput(coords=coords, points=points, batch=coords[:, 0].clone(), source_indices=first,
-                      num_clouds=len(arrays), kpfcn=kpfcn)
+                      num_clouds=len(arrays), kpfcn=kpfcn, centroids=voxel_means(stacked, inverse.numpy(), len(first)))
+
+
+def voxel_means(points: np.ndarray, inverse: np.ndarray, count: int) -> np.ndarray:
+    """Mean ``[count, 3]`` of the ``points`` [N, 3] of each voxel (``inverse`` [N]: point -> voxel row)."""
+    sums = np.zeros((count, 3))
+    np.add.at(sums, inverse, points)
+    return sums / np.bincount(inverse, minlength=count)[:, None]
 
 
 class FCGF(SFCN):

@@ -8,7 +8,6 @@ import numpy as np
 import torch
 
 from dbenet_core.model.dbenet import FCGF, ModelInputError, check_cloud, prepare_batch
-from dbenet_core.sparse import quantize
 
 
 def model_device(model: torch.nn.Module) -> torch.device:
@@ -41,15 +40,7 @@ def extract_features(model: FCGF, points: np.ndarray, voxel_size: float | None =
     finally:
         model.train(was_training)
     if keypoints == "centroid":
-        _, inverse, _ = quantize(cloud, model.config.voxel_size)  # the voxels prepare_batch made, in its order
-        located = voxel_means(np.asarray(points, dtype=np.float64), inverse.numpy(), len(features))
+        located = batch.centroids / scale
     else:
         located = np.asarray(points)[batch.source_indices.numpy()]
     return located.astype(np.float32), features.cpu().numpy().astype(np.float32)
-
-
-def voxel_means(points: np.ndarray, inverse: np.ndarray, count: int) -> np.ndarray:
-    """Mean ``[count, 3]`` of the ``points`` [N, 3] of each voxel (``inverse`` [N]: point -> voxel row)."""
-    sums = np.zeros((count, 3))
-    np.add.at(sums, inverse, points)
-    return sums / np.bincount(inverse, minlength=count)[:, None]

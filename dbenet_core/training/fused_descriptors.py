@@ -24,11 +24,12 @@ def fpfh_settings(preset_name: str, model_config: ModelConfig) -> RegistrationCo
     return with_voxel_size(preset(preset_name), model_config.voxel_size)
 
 
-def training_descriptors(output, viewpoints: Sequence[np.ndarray], model_config: ModelConfig,
+def training_descriptors(output, batch, viewpoints: Sequence[np.ndarray], model_config: ModelConfig,
                          settings: RegistrationConfig):
-    """``output`` (a :class:`~dbenet_core.model.dbenet.ModelOutput`) with its features replaced by the
-    fused descriptors when ``model_config.fpfh_weight`` > 0 (cloud ``b`` of the batch has its sensor
-    at ``viewpoints[b]``, metres in its frame); unchanged otherwise."""
+    """``output`` (the :class:`~dbenet_core.model.dbenet.ModelOutput` of ``batch``, a
+    :class:`~dbenet_core.model.dbenet.ModelInput`) with its features replaced by the fused descriptors
+    when ``model_config.fpfh_weight`` > 0, FPFH at the voxel centroids as in registration (cloud ``b``
+    of the batch has its sensor at ``viewpoints[b]``, metres in its frame); unchanged otherwise."""
     weight = model_config.fpfh_weight
     if weight == 0.0:
         return output
@@ -36,7 +37,7 @@ def training_descriptors(output, viewpoints: Sequence[np.ndarray], model_config:
     fpfh = torch.zeros((len(features), 33), dtype=features.dtype, device=features.device)
     for cloud, viewpoint in enumerate(viewpoints):
         rows = output.batch == cloud
-        points = output.points[rows].detach().cpu().numpy()
-        part = fpfh_part(fpfh_at(to_open3d(points), settings, np.asarray(viewpoint, dtype=np.float64)), weight)
+        centroids = batch.centroids[rows.cpu().numpy()].astype(np.float32)  # registration's keypoints are float32
+        part = fpfh_part(fpfh_at(to_open3d(centroids), settings, np.asarray(viewpoint, dtype=np.float64)), weight)
         fpfh[rows] = torch.from_numpy(part).to(features)
     return dataclasses.replace(output, features=torch.cat([fpfh, network_scale(weight) * features], dim=1))

@@ -286,7 +286,7 @@ def _batch_loss(model, teacher, pairs: list[TrainingPair], config: TrainConfig, 
     batch = prepare_batch(clouds, model_config).to(config.device)
     output = model(batch)
     viewpoints = [viewpoint for pair in pairs for viewpoint in (pair.viewpoint0, pair.viewpoint1)]
-    descriptors = training_descriptors(output, viewpoints, model_config, fpfh_settings(config.preset, model_config))
+    descriptors = training_descriptors(output, batch, viewpoints, model_config, fpfh_settings(config.preset, model_config))
     generator = torch.Generator().manual_seed(config.seed * SEED_STRIDE + step)
     positive, negative = contrastive_terms(descriptors, pairs, config.positive_radius_factor * voxel_size,
                                            config.loss, generator)
@@ -318,8 +318,8 @@ def evaluate_pairs(model: torch.nn.Module, dataset: PairDataset, count: int, inl
     ratios = []
     for index in range(min(count, len(dataset))):
         pair = dataset.sample(index, 0)
-        output = model(prepare_batch([pair.points0, pair.points1], model.config).to(device))
-        output = training_descriptors(output, [pair.viewpoint0, pair.viewpoint1], model.config,
+        batch = prepare_batch([pair.points0, pair.points1], model.config)
+        output = training_descriptors(model(batch.to(device)), batch, [pair.viewpoint0, pair.viewpoint1], model.config,
                                       fpfh_settings(preset_name, model.config))
         features0, points0 = (tensor.cpu().numpy() for tensor in _split_clouds(output, 0))
         features1, points1 = (tensor.cpu().numpy() for tensor in _split_clouds(output, 1))

@@ -359,7 +359,8 @@ def test_a_model_with_an_fpfh_weight_trains_on_the_descriptor_registration_compu
     from dbenet_core.training.fused_descriptors import fpfh_settings, training_descriptors
     from dbenet_core.training.trainer import TrainingError, build_datasets, train
 
-    result = train(_train_config(tmp_path, steps=2, fpfh_weight=0.5, val_root=tmp_path / "data", val_pairs=1))
+    result = train(_train_config(tmp_path, steps=2, fpfh_weight=0.5, fused_loss=True, val_root=tmp_path / "data",
+                                 val_pairs=1))
     assert json.loads(result.model_path.with_suffix(".json").read_text())["config"]["fpfh_weight"] == 0.5
     pair = build_datasets(_train_config(tmp_path), 0.025)[0].sample(1, 3)
     model = result.model.eval()
@@ -375,6 +376,8 @@ def test_a_model_with_an_fpfh_weight_trains_on_the_descriptor_registration_compu
     np.testing.assert_allclose(registered, seen.features.numpy(), atol=1e-5)
     with pytest.raises(TrainingError, match="fpfh-weight"):
         train(_train_config(tmp_path, "bad", fpfh_weight=1.0))
+    with pytest.raises(TrainingError, match="fused-loss needs"):
+        train(_train_config(tmp_path, "unweighted", fused_loss=True))
 
 
 def test_augmentation_moves_the_sensor_position_with_the_cloud(tmp_path):

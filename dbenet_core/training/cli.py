@@ -55,8 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit-min", type=float,
                         help="stop (checkpointed, resumable) after this many minutes")
     parser.add_argument("--fpfh-weight", type=float,
-                        help="FPFH share of the trained model's descriptor, in [0, 1): the loss and the validation "
-                             "see the fused descriptor (default: the initial model's, 0 for a new network)")
+                        help="FPFH share of the trained model's descriptor, in [0, 1) (default: the initial model's, "
+                             "0 for a new network)")
+    parser.add_argument("--fused-loss", action="store_true",
+                        help="train and validate on the descriptor fused with FPFH at that weight, not the network's "
+                             "alone (measured worse so far: docs/MODELS.md)")
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (cuda:LOCAL_RANK under torchrun)")
     parser.add_argument("--seed", type=int, default=0)
@@ -81,7 +84,7 @@ def config_from_args(args: argparse.Namespace):
         loss=ContrastiveLossConfig(negative_weight=args.negative_weight), threads=args.threads,
         seed=args.seed, device=device, progress=not args.no_progress,
         time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
-        fpfh_weight=args.fpfh_weight,
+        fpfh_weight=args.fpfh_weight, fused_loss=args.fused_loss,
     )
 
 

@@ -1,8 +1,10 @@
 """The descriptors a training loss and its validation see: the network's, or, for a model with an
 FPFH weight, the fused descriptor that registration computes (:func:`dbenet_core.features.dbenet_features`).
 
-Training through the fusion makes the network learn what FPFH misses instead of re-learning it; the
-FPFH columns are constants (no gradient), the network's columns carry the gradient.
+Training through the fusion (``dbenet train --fused-loss``) is meant to make the network learn what
+FPFH misses instead of re-learning it: the FPFH columns are constants (no gradient), the network's
+columns carry the gradient. On the real-data yardstick it has so far done worse than training the
+network alone and fusing afterwards (docs/MODELS.md), so it is off by default.
 """
 
 from __future__ import annotations

@@ -68,8 +68,9 @@ class TrainConfig:
     through ``import_checkpoint``) or one of ours (``own``, ``.safetensors``). ``kd_teacher`` is a
     checkpoint of ours whose fused features teach the student's. ``val_inlier_factor`` x voxel is the
     inlier distance of the validation FMR (4 x 0.025 m = the 3DMatch 10 cm). ``fpfh_weight`` sets the
-    trained model's FPFH weight (its descriptor, trained and validated through the fusion); None keeps
-    the initial model's (0 for a new or imported network).
+    trained model's FPFH weight (None keeps the initial model's, 0 for a new or imported network).
+    ``fused_loss`` trains and validates on the fused descriptor at that weight instead of the
+    network's alone (measured worse on the real-data yardstick so far: docs/MODELS.md).
     """
 
     dataset: DatasetKind
@@ -106,6 +107,7 @@ class TrainConfig:
     progress: bool = True
     time_limit_s: float | None = None
     fpfh_weight: float | None = None
+    fused_loss: bool = False
 
     def validate(self) -> None:
         """Raise :class:`TrainingError` naming the first inconsistent option."""
@@ -286,7 +288,10 @@ def _batch_loss(model, teacher, pairs: list[TrainingPair], config: TrainConfig, 
     batch = prepare_batch(clouds, model_config).to(config.device)
     output = model(batch)
     viewpoints = [viewpoint for pair in pairs for viewpoint in (pair.viewpoint0, pair.viewpoint1)]
-    descriptors = training_descriptors(output, batch, viewpoints, model_config, fpfh_settings(config.preset, model_config))
+    descriptors = output
+    if config.fused_loss:
+        descriptors = training_descriptors(output, batch, viewpoints, model_config,
+                                           fpfh_settings(config.preset, model_config))
     generator = torch.Generator().manual_seed(config.seed * SEED_STRIDE + step)
     positive, negative = contrastive_terms(descriptors, pairs, config.positive_radius_factor * voxel_size,
                                            config.loss, generator)
@@ -306,11 +311,11 @@ def _unwrap(model) -> torch.nn.Module:
 
 @torch.no_grad()
 def evaluate_pairs(model: torch.nn.Module, dataset: PairDataset, count: int, inlier_distance: float,
-                   device: str = "cpu", preset_name: PresetName = "indoor") -> dict:
+                   device: str = "cpu", fused_preset: PresetName | None = None) -> dict:
     """Feature-match recall over the first ``count`` pairs (epoch-0 augmentation) of ``dataset``.
 
-    Mutual nearest neighbours in feature space (the descriptors registration uses: fused with FPFH
-    at ``preset_name``'s radii when the model has an FPFH weight); a match is an inlier when the ground truth puts its two
+    Mutual nearest neighbours in feature space (the network's descriptors, or with ``fused_preset``
+    the descriptor fused with FPFH at the model's weight and that preset's radii); a match is an inlier when the ground truth puts its two
     points within ``inlier_distance`` metres; a pair counts for FMR when > 5 % of its matches are inliers.
     """
     was_training = model.training
@@ -319,8 +324,10 @@ def evaluate_pairs(model: torch.nn.Module, dataset: PairDataset, count: int, inl
     for index in range(min(count, len(dataset))):
         pair = dataset.sample(index, 0)
         batch = prepare_batch([pair.points0, pair.points1], model.config)
-        output = training_descriptors(model(batch.to(device)), batch, [pair.viewpoint0, pair.viewpoint1], model.config,
-                                      fpfh_settings(preset_name, model.config))
+        output = model(batch.to(device))
+        if fused_preset is not None:
+            output = training_descriptors(output, batch, [pair.viewpoint0, pair.viewpoint1], model.config,
+                                          fpfh_settings(fused_preset, model.config))
         features0, points0 = (tensor.cpu().numpy() for tensor in _split_clouds(output, 0))
         features1, points1 = (tensor.cpu().numpy() for tensor in _split_clouds(output, 1))
         source, target = match_features(features0, features1, mutual=True)
@@ -381,6 +388,8 @@ def train(config: TrainConfig, datasets: tuple[PairDataset, PairDataset | None] 
         raise TrainingError(f"--resume: no {STATE_FILE} under {out}")
     else:
         (model, report), state = build_training_model(config), None
+    if config.fused_loss and model.config.fpfh_weight == 0.0:
+        raise TrainingError("--fused-loss needs a model with an FPFH weight above 0 (--fpfh-weight)")
     train_set, val_set = datasets if datasets is not None else build_datasets(config, model.config.voxel_size)
     per_epoch = steps_per_epoch(len(train_set), config.batch, process.world_size)
     optimizer = _optimizer(config, [p for p in model.parameters() if p.requires_grad])
@@ -441,7 +450,7 @@ def train(config: TrainConfig, datasets: tuple[PairDataset, PairDataset | None] 
 
 def _validate(model: torch.nn.Module, val_set: PairDataset, config: TrainConfig, log: MetricsLog, step: int) -> dict:
     validation = evaluate_pairs(model, val_set, config.val_pairs, config.val_inlier_factor * model.config.voxel_size,
-                                config.device, config.preset)
+                                config.device, config.preset if config.fused_loss else None)
     log.add_validation({"step": step, **validation})
     return validation
 

@@ -10,7 +10,7 @@ floors halfway (in ratio) between the trained and the untrained fused figures, b
 carries an untrained network's fusion through every pair (a ceiling on the pose error cannot tell
 them apart; the inlier ratio can). Indoor: indoor.safetensors sha256 45fdc35e9580a088... of commit
 9e6668e (FPFH weight 0). Outdoor: 269e0fcf3dd7faee..., the fine-tuned model of 2026-12-17 (step 2300)
-(docs/MODELS.md), FPFH weight 0.9 since commit "outdoor fused". When the weights change, run that
+(docs/MODELS.md), FPFH weight 0.9 since commit ad8170e. When the weights change, run that
 script, put the new figures here with the date and the commit, and say them in the commit message.
 The figures each pair measured (IR, RE deg, TE m; untrained = a random-init network of the same
 configuration, ``--untrained``); keypoints are voxel centroids since the same commit (the indoor

@@ -156,6 +156,9 @@ def test_options_left_out_keep_the_presets_values(command):
         assert config_from_args(build_parser().parse_args(command + ["--preset", name])) == preset(name)
     config = config_from_args(build_parser().parse_args(command + ["--preset", "indoor", "--keypoints", "0", "--seed", "4"]))
     assert config.match.num_keypoints is None and config.match.seed == config.ransac.seed == 4
+    assert config.descriptor.fpfh_weight is None, "left out: the model's own FPFH weight"
+    config = config_from_args(build_parser().parse_args(command + ["--preset", "outdoor", "--fpfh-weight", "0"]))
+    assert config.descriptor.fpfh_weight == 0.0
 
 
 def test_any_input_error_of_the_family_exits_2_with_one_line(good_cloud, capsys):
@@ -163,6 +166,8 @@ def test_any_input_error_of_the_family_exits_2_with_one_line(good_cloud, capsys)
     assert main(["register", str(good_cloud), str(good_cloud), "--descriptor", "fpfh", "--keypoints", "-5"]) == 2
     error = capsys.readouterr().err
     assert error.startswith("dbenet: error: match.num_keypoints must be None or an integer of at least 1") and error.count("\n") == 1
+    assert main(["register", str(good_cloud), str(good_cloud), "--fpfh-weight", "1.5"]) == 2
+    assert "descriptor.fpfh_weight must be None or in [0, 1)" in capsys.readouterr().err
 
 
 def test_register_chooses_the_preset_from_the_clouds_and_says_so(shared_data, capsys):

@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -114,38 +113,51 @@ def ten_scan_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_ctrl_c_mid_run_stops_after_the_cloud_in_progress_and_writes_the_outputs(ten_scan_bag: Path, tmp_path: Path,
-                                                                                 capsys) -> None:
+                                                                                 capsys, monkeypatch) -> None:
     out = tmp_path / "out"
     handler_before = signal.getsignal(signal.SIGINT)  # not always Python's default: earlier tests start rclpy
-    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
-    try:
-        assert replay_main([str(ten_scan_bag), "--out", str(out), *FAST]) == 130
-    finally:
-        timer.cancel()
+    process = SequentialStep.process
+    calls = []
+
+    def interrupted_at_the_third_cloud(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:  # a real SIGINT while a cloud is in progress (not a timer: replay may finish first)
+            os.kill(os.getpid(), signal.SIGINT)
+        return process(self, *args, **kwargs)
+
+    monkeypatch.setattr(SequentialStep, "process", interrupted_at_the_third_cloud)
+    assert replay_main([str(ten_scan_bag), "--out", str(out), *FAST]) == 130
     assert "stopped: interrupted" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
-    assert 1 <= metrics["counts"]["frames"] < 10 and metrics["stopped"].startswith("interrupted")
+    assert metrics["counts"]["frames"] == 3 and metrics["stopped"].startswith("interrupted")
     assert_outputs_written(out, poses=len(np.loadtxt(out / "trajectory_tum.txt", ndmin=2)))
     assert signal.getsignal(signal.SIGINT) is handler_before, "the handler is restored"
 
 
-def test_sigterm_mid_run_closes_the_bag_and_writes_the_outputs_without_a_traceback(ten_scan_bag: Path,
+@pytest.fixture(scope="module")
+def forty_scan_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Long enough that a signal 1.5 s in lands mid-run (replay takes about 0.1-0.5 s a cloud)."""
+    bag = tmp_path_factory.mktemp("forty_scans") / "bag"
+    write_drive_bag(bag, 40)
+    return bag
+
+
+def test_sigterm_mid_run_closes_the_bag_and_writes_the_outputs_without_a_traceback(forty_scan_bag: Path,
                                                                                    tmp_path: Path) -> None:
-    bag, out, number, code = ten_scan_bag, tmp_path / "out", signal.SIGTERM, 143
+    bag, out, number, code = forty_scan_bag, tmp_path / "out", signal.SIGTERM, 143
     process = subprocess.Popen([sys.executable, "-m", "dbenet_ros.replay", str(bag), "--out", str(out), *FAST],
                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
     deadline = time.monotonic() + 120
     while not (out / "bag").exists() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(1.5)  # a cloud or two into the 10 (0.3-0.5 s each)
+    time.sleep(1.5)  # a few clouds into the 40
     process.send_signal(number)
     stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == code, stderr
     assert "Traceback" not in stderr and "stopped: interrupted" in stdout
     metrics = json.loads((out / "metrics.json").read_text())
-    assert 1 <= metrics["counts"]["frames"] < 10 and metrics["stopped"].startswith("interrupted")
+    assert 1 <= metrics["counts"]["frames"] < 40 and metrics["stopped"].startswith("interrupted")
     assert_outputs_written(out, poses=len(np.loadtxt(out / "trajectory_tum.txt", ndmin=2)))
 
 

@@ -244,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fault-methods", default="hybrid,kiss_icp,small_gicp")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks" / "odometry")
     args = parser.parse_args(argv)
+    if not 2 * GAP_SCANS < args.fault_scans <= args.scans:
+        parser.error(f"--fault-scans must be above {2 * GAP_SCANS} (the fault starts halfway and the gap lasts "
+                     f"{GAP_SCANS} scans) and at most --scans (the fault cases use the drive's first scans)")
     set_torch_threads(args.threads)
     runners = {"hybrid": run_dbenet("hybrid", args.threads), "learned": run_dbenet("learned", args.threads),
                "hybrid (node: async checks)": run_dbenet("hybrid", args.threads, asynchronous=True),

@@ -1,4 +1,5 @@
-"""Descriptor registry: ``dbenet`` (the network) and ``fpfh`` (Open3D FPFH), behind one interface.
+"""Descriptor registry: ``dbenet`` (the network, fused with FPFH by the model's weight) and ``fpfh``
+(Open3D FPFH), behind one interface.
 
 A descriptor maps ``[N, 3]`` points (metres), a :class:`~dbenet_core.config.RegistrationConfig`
 and the sensor's position in the points' frame (``viewpoint``, where normals face) to
@@ -90,8 +91,9 @@ def fuse_descriptors(network: np.ndarray, fpfh: np.ndarray, weight: float) -> np
 @register_descriptor("dbenet")
 def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """DBENet descriptors, one per voxel (keypoint: the voxel's centroid), from the model named (or
-    checkpoint path) in the config: the network's 32-d unit descriptors, fused with FPFH at the same keypoints (normals facing
-    ``viewpoint``) when the FPFH weight (the config's, else the model's) is above 0."""
+    checkpoint path) in the config: the network's 32-d unit descriptors, fused with FPFH at the same
+    keypoints (normals facing ``viewpoint``; 65-d) when the FPFH weight (the config's, else the
+    model's) is above 0."""
     try:
         from dbenet_core.model.inference import extract_features
     except ImportError as error:

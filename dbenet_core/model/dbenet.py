@@ -102,8 +102,7 @@ def prepare_batch(clouds: Sequence[np.ndarray], config: ModelConfig) -> ModelInp
 
 def voxel_means(points: np.ndarray, inverse: np.ndarray, count: int) -> np.ndarray:
     """Mean ``[count, 3]`` of the ``points`` [N, 3] of each voxel (``inverse`` [N]: point -> voxel row)."""
-    sums = np.zeros((count, 3))
-    np.add.at(sums, inverse, points)
+    sums = np.stack([np.bincount(inverse, weights=points[:, axis], minlength=count) for axis in range(3)], axis=1)
     return sums / np.bincount(inverse, minlength=count)[:, None]
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.config import DescriptorConfig, RefineConfig, RegistrationConfig, preset
-from dbenet_core.geometry import invert_transform, transform_errors
+from dbenet_core.geometry import invert_transform, transform_errors, transform_points
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, inlier_ratio
 from dbenet_core.registration import Features, compute_features, register_features
@@ -111,13 +111,17 @@ class FeatureCache:
         return self._features[key]
 
 
-def measure(pair: RealPair, cache: FeatureCache, fused: bool = False) -> PairFigures:
+def measure(pair: RealPair, cache: FeatureCache, fused: bool = False, T_moved: np.ndarray | None = None) -> PairFigures:
     """Register ``pair`` (RANSAC only) with the model under test (its network alone, or with
-    ``fused`` its descriptor as shipped) and return its figures."""
+    ``fused`` its descriptor as shipped) and return its figures; ``T_moved`` (4 x 4) re-poses the
+    source first (its features are then computed afresh)."""
     config = ransac_config(pair.preset, fused)
     truth = truth_of(pair, cache.root)
-    result = register_features(cache.features(pair.source, pair.preset, fused),
-                               cache.features(pair.target, pair.preset, fused), config)
+    source = cache.features(pair.source, pair.preset, fused)
+    if T_moved is not None:
+        moved = transform_points(read_points(cache.root / pair.source)[:, :3], T_moved)
+        source, truth = compute_features(moved, config, "moved source"), truth @ invert_transform(T_moved)
+    result = register_features(source, cache.features(pair.target, pair.preset, fused), config)
     rotation_error, translation_error = transform_errors(result.transformation, truth)
     ratio = inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[pair.preset])
     return PairFigures(pair.name, config.descriptor.model, ratio, rotation_error, translation_error,

@@ -114,6 +114,30 @@ def test_the_shipped_descriptor_as_registration_uses_it_registers_the_real_pair(
     assert got.inlier_ratio > figures(name).inlier_ratio, "the fusion must add to the network alone"
 
 
+# A re-posed source (yaw 137 deg, 3.6 m shift): the fused outdoor descriptor measured 0.26-0.80 deg /
+# 0.07-0.11 m, 60-155 inliers, IR 0.29-0.48 on these pairs (251 deg: up to 1.22 deg / 0.20 m); the
+# network alone registers 15 of 120 such Hilti trials on the yardstick (docs/MODELS.md), and fails all
+# four here (a checkpoint with FPFH weight 0 under DBENET_TEST_MODEL_OUTDOOR).
+RE_POSED = (137.0, (3.0, -2.0))
+RE_POSED_LIMITS = (2.5, 0.4, 0.14)  # rotation deg, translation m, inlier ratio floor
+
+
+@pytest.mark.parametrize("name", sorted(FUSED_LIMITS))
+def test_the_shipped_outdoor_descriptor_registers_the_pair_at_another_yaw_and_place(shared_data, one_torch_thread, name):
+    from scipy.spatial.transform import Rotation
+
+    yaw_deg, shift = RE_POSED
+    T_moved = np.eye(4)
+    T_moved[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    T_moved[:2, 3] = shift
+    got = measure(PAIR_BY_NAME[name], FeatureCache(shared_data), fused=True, T_moved=T_moved)
+    max_rotation_deg, max_translation, floor = RE_POSED_LIMITS
+    summary = (f"{name} re-posed: RE {got.rotation_error_deg:.2f} deg, TE {got.translation_error_m:.3f} m, "
+               f"IR {got.inlier_ratio:.3f}, accepted {got.accepted}")
+    assert got.accepted and got.inlier_ratio >= floor, summary
+    assert got.rotation_error_deg <= max_rotation_deg and got.translation_error_m <= max_translation, summary
+
+
 def test_shipped_outdoor_weights_match_hilti_keyframes_better_than_chance(figures):
     ratios = [figures(name).inlier_ratio for name in HILTI_PAIRS]
     assert np.mean(ratios) >= HILTI_MEAN_INLIER_RATIO_FLOOR, f"Hilti IR {np.round(ratios, 4).tolist()}"

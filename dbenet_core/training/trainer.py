@@ -287,9 +287,9 @@ def _batch_loss(model, teacher, pairs: list[TrainingPair], config: TrainConfig, 
     model_config = _unwrap(model).config
     batch = prepare_batch(clouds, model_config).to(config.device)
     output = model(batch)
-    viewpoints = [viewpoint for pair in pairs for viewpoint in (pair.viewpoint0, pair.viewpoint1)]
     descriptors = output
     if config.fused_loss:
+        viewpoints = [viewpoint for pair in pairs for viewpoint in (pair.viewpoint0, pair.viewpoint1)]
         descriptors = training_descriptors(output, batch, viewpoints, model_config,
                                            fpfh_settings(config.preset, model_config))
     generator = torch.Generator().manual_seed(config.seed * SEED_STRIDE + step)
@@ -315,8 +315,9 @@ def evaluate_pairs(model: torch.nn.Module, dataset: PairDataset, count: int, inl
     """Feature-match recall over the first ``count`` pairs (epoch-0 augmentation) of ``dataset``.
 
     Mutual nearest neighbours in feature space (the network's descriptors, or with ``fused_preset``
-    the descriptor fused with FPFH at the model's weight and that preset's radii); a match is an inlier when the ground truth puts its two
-    points within ``inlier_distance`` metres; a pair counts for FMR when > 5 % of its matches are inliers.
+    the descriptor fused with FPFH at the model's weight and that preset's radii); a match is an
+    inlier when the ground truth puts its two points within ``inlier_distance`` metres; a pair counts
+    for FMR when > 5 % of its matches are inliers.
     """
     was_training = model.training
     model.eval()

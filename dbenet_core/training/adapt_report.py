@@ -20,7 +20,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from dbenet_core.config import RefineConfig, RegistrationConfig
@@ -30,24 +29,10 @@ from dbenet_core.odometry import Odometry
 from dbenet_core.registration import register
 from dbenet_core.training.adapt_inputs import BagScans
 from dbenet_core.training.pseudo_poses import LEARNED_ODOMETRY, CheckedPair, PseudoTrajectory
+from dbenet_core.yardstick import random_pose
 
-LIDAR_MAX_SHIFT = 5.0
 NOISE = 0.05
 METRICS = ("inlier_ratio", "success", "ate_m")
-
-
-def random_pose(points: np.ndarray, setting: str, rng: np.random.Generator) -> np.ndarray:
-    """A random re-posing 4 x 4 for ``points``: SO(3) about the centroid (indoor), yaw + shift (outdoor)."""
-    T = np.eye(4)
-    if setting == "indoor":
-        T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
-        centroid = points.mean(axis=0)
-        T[:3, 3] = centroid - T[:3, :3] @ centroid
-    else:
-        T[:3, :3] = Rotation.from_euler("z", rng.uniform(0.0, 2.0 * np.pi)).as_matrix()
-        angle, radius = rng.uniform(0.0, 2.0 * np.pi), rng.uniform(0.0, LIDAR_MAX_SHIFT)
-        T[:2, 3] = radius * np.cos(angle), radius * np.sin(angle)
-    return T
 
 
 def unrefined(config: RegistrationConfig) -> RegistrationConfig:
@@ -65,7 +50,7 @@ def evaluate_model(scans: BagScans, pairs: list[CheckedPair], trajectory: Pseudo
     ratios, successes = [], []
     for pair in tqdm([p for p in pairs for _ in range(repeats)], desc=f"evaluate {label}", unit="pair"):
         source = points[pair.source]
-        move = random_pose(source, setting, rng)
+        move = random_pose(setting, source, rng)
         truth = pair.T_target_source @ invert_transform(move)
         result = register(transform_points(source, move), points[pair.target], config)
         ratios.append(inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[setting])

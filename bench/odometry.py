@@ -37,11 +37,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dbenet_core.config import DescriptorConfig, OdometryConfig, preset  # noqa: E402
-from dbenet_core.datasets.kitti import read_poses, read_times  # noqa: E402
+from dbenet_core.datasets.kitti import read_poses, read_times, read_velodyne_bin  # noqa: E402
 from dbenet_core.features import set_torch_threads  # noqa: E402
 from dbenet_core.geometry import invert_transform, make_transform, motion_magnitude, scale_motion, transform_points  # noqa: E402
 from dbenet_core.metrics import absolute_trajectory_error, relative_pose_error  # noqa: E402
 from dbenet_core.synthetic import generate_drive  # noqa: E402
+from dbenet_core.yardstick import HILTI_PRIOR_SECONDS  # noqa: E402
 from dbenet_core.odometry import Odometry  # noqa: E402
 from dbenet_ros.outputs import OutputBuilder, OutputOptions  # noqa: E402
 from dbenet_ros.sequential import SequentialStep  # noqa: E402
@@ -84,9 +85,10 @@ def drive_sequence(num_scans: int) -> Sequence:
 
 def hilti_sequence() -> Sequence:
     files = sorted((HILTI / "velodyne").glob("*.bin"))
-    scans = [np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3] for path in files]
-    # 1.5 s between keyframes: the prior must extrapolate that far, keyframes every 2 m.
-    odometry = OdometryConfig(tracking_voxel=0.5, max_prior_seconds=2.0, keyframe_distance=2.0, keyframe_seconds=5.0)
+    scans = [read_velodyne_bin(path)[:, :3] for path in files]
+    # 1.5 s between keyframes: the prior must extrapolate that far (as in the yardstick's walk), keyframes every 2 m.
+    odometry = OdometryConfig(tracking_voxel=0.5, max_prior_seconds=HILTI_PRIOR_SECONDS, keyframe_distance=2.0,
+                              keyframe_seconds=5.0)
     return Sequence(f"Hilti OS0 keyframes ({len(scans)} scans, 1.5 s apart)", scans, read_times(HILTI / "times.txt"),
                     read_poses(HILTI / "poses.txt"), 40.0, 0.25, odometry)
 

@@ -287,9 +287,10 @@ class Odometry:
         is wrong, and RANSAC needs no guess), after a tracking failure also with the scan turned by
         ``recovery_yaws_deg`` (learned descriptors are not invariant to large rotations), then refine
         the estimate by tracking from it (kept when its health checks pass and it moved the estimate
-        beyond the check tolerance: RANSAC without a guess can under-estimate the motion); on success tracking resumes from the result and the scan
-        becomes a keyframe. ``velocity``: the motion found becomes the constant-velocity model
-        (not after a tracking failure, where the scan may have jumped)."""
+        beyond the check tolerance: RANSAC without a guess can under-estimate the motion); on
+        success tracking resumes from the result and the scan becomes a keyframe. ``velocity``: the
+        motion found becomes the constant-velocity model (not after a tracking failure, where the
+        scan may have jumped)."""
         features = compute_features(points, self.config, "scan")
         result = None
         yaws = (0.0, *self.odometry.recovery_yaws_deg) if tracked is not None else (0.0,)

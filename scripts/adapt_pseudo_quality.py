@@ -16,7 +16,7 @@ import numpy as np
 from dbenet_core.config import DescriptorConfig, preset
 from dbenet_core.geometry import invert_transform, transform_errors
 from dbenet_core.metrics import absolute_trajectory_error
-from dbenet_core.training.adapt import AdaptConfig, teacher_config
+from dbenet_core.training.adapt import AdaptConfig, held_out_mask, teacher_config
 from dbenet_core.training.adapt_inputs import poses_at_scans, read_pose_topic, read_scans
 from dbenet_core.training.pseudo_poses import DISTANCE_RANGE, candidate_pairs, check_pairs, sequential_trajectory
 
@@ -37,8 +37,7 @@ def main() -> None:
     scans = read_scans(args.bag, args.topic, registration.voxel_size, config.max_scans, config.min_scans)
     _, reference = poses_at_scans(read_pose_topic(args.bag, args.pose_topic, scans.frame_id), scans)
     trajectory = sequential_trajectory(scans.points, scans.stamps, registration)
-    span = scans.stamps[-1] - scans.stamps[0]
-    held_out = scans.stamps >= scans.stamps[0] + (1.0 - config.held_out_fraction) * span
+    held_out = held_out_mask(scans.stamps, config.held_out_fraction)
     candidates = candidate_pairs(trajectory, held_out, config.checks, DISTANCE_RANGE["outdoor"])
     pairs, _ = check_pairs(scans.points, candidates, held_out, registration, config.checks)
 

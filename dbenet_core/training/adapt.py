@@ -214,13 +214,18 @@ def adapt(config: AdaptConfig) -> dict:
     return report
 
 
+def held_out_mask(stamps: np.ndarray, fraction: float) -> np.ndarray:
+    """Which scans (stamps [N], seconds) lie in the last ``fraction`` of the bag's time span: the
+    kept-out part, never trained on."""
+    return stamps >= stamps[0] + (1.0 - fraction) * (stamps[-1] - stamps[0])
+
+
 def _adapt_in(config: AdaptConfig, work: Path, model: str, setting: str, variant: str) -> dict:
     base = preset(setting)
     registration = teacher_config(base.replace(descriptor=DescriptorConfig(model=model)), config)
     scans = read_scans(config.bag, config.topic, base.voxel_size, config.max_scans, config.min_scans)
     digest = bag_sha256(config.bag)
-    span = scans.stamps[-1] - scans.stamps[0]
-    held_out = scans.stamps >= scans.stamps[0] + (1.0 - config.held_out_fraction) * span
+    held_out = held_out_mask(scans.stamps, config.held_out_fraction)
     trajectory = _trajectory(config, scans, registration)
     pairs, summary = _checked_pairs(config, scans, trajectory, held_out, registration, setting)
     evaluation_pairs = [p for p in pairs if p.held_out][:config.max_eval_pairs]

@@ -80,9 +80,17 @@ def test_old_model_json_without_a_weight_loads_as_the_network_alone(tmp_path):
     assert load_model(weights_path).config.fpfh_weight == 0.0
 
 
-def test_weights_outside_zero_to_one_are_refused():
+def test_weights_outside_zero_to_one_are_refused(tmp_path):
+    from dbenet_core.checkpoints import CheckpointError
+
     with pytest.raises(ModelConfigError, match="fpfh_weight"):
         ModelConfig(fpfh_weight=1.0)
+    weights_path, json_path = save_checkpoint(build_model(ModelConfig.indoor()), tmp_path / "bad_weight")
+    meta = json.loads(json_path.read_text())
+    meta["config"]["fpfh_weight"] = 1.5
+    json_path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="invalid model configuration: fpfh_weight must be in"):
+        load_model(weights_path)
     with pytest.raises(ConfigError, match="fpfh_weight"):
         DescriptorConfig(fpfh_weight=-0.1)
 

@@ -22,6 +22,8 @@ from typing import Any, Literal
 from dbenet_core.errors import InputError
 
 DescriptorName = Literal["dbenet", "fpfh"]
+ViewpointMode = Literal["origin", "estimate"]
+VIEWPOINT_MODES = ("origin", "estimate")
 RefineMethod = Literal["none", "point_to_plane"]
 
 
@@ -62,6 +64,11 @@ class DescriptorConfig:
 
     ``fpfh_weight``: share of FPFH in the ``dbenet`` descriptor (see
     :class:`dbenet_core.model.config.ModelConfig`); None takes the model's, 0 is the network alone.
+
+    ``viewpoint``: where the normals of FPFH (and of the model's FPFH head) face. ``origin``: the
+    cloud's frame origin, the sensor of a scan in its own frame. ``estimate``:
+    :func:`dbenet_core.geometry.estimate_viewpoint`, for clouds whose frame is not the camera's
+    (fragments re-posed or fused in a map frame); the ``indoor`` preset's choice.
     """
 
     name: DescriptorName = "dbenet"
@@ -73,9 +80,12 @@ class DescriptorConfig:
     fpfh_max_nn_normal: int = 30
     fpfh_max_nn_feature: int = 100
     fpfh_weight: float | None = None
+    viewpoint: ViewpointMode = "origin"
 
     def __post_init__(self) -> None:
         _check_optional_count("descriptor.threads", self.threads)
+        if self.viewpoint not in VIEWPOINT_MODES:
+            raise ConfigError(f"descriptor.viewpoint must be one of {VIEWPOINT_MODES}, got {self.viewpoint!r}")
         if self.fpfh_weight is not None and not 0.0 <= self.fpfh_weight < 1.0:
             raise ConfigError(f"descriptor.fpfh_weight must be None or in [0, 1), got {self.fpfh_weight!r}")
 
@@ -273,14 +283,15 @@ class OdometryConfig:
 
 
 def indoor() -> RegistrationConfig:
-    """Preset for 3DMatch-like indoor fragments (voxel 0.025 m).
+    """Preset for 3DMatch-like indoor fragments (voxel 0.025 m); normals face an estimated viewpoint
+    (``descriptor.viewpoint``), so re-posed or map-frame fragments describe as in the camera frame.
 
     10000 keypoints per fragment: with 5000, fewer estimates pass the 30-inlier gate on real
     3DMatch pairs (docs/PRESETS.md).
     """
     return RegistrationConfig(
         voxel=VoxelConfig(voxel_size=0.025),
-        descriptor=DescriptorConfig(model="indoor"),
+        descriptor=DescriptorConfig(model="indoor", viewpoint="estimate"),
         match=MatchConfig(num_keypoints=10_000),
         ransac=RansacConfig(distance_factor=1.5, ransac_n=3),
     )

@@ -140,3 +140,36 @@ def estimate_normals(cloud, radius: float, max_nn: int, viewpoint: np.ndarray | 
 
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
     cloud.orient_normals_towards_camera_location(np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64))
+
+
+def _facing_score(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Mean |cos| between each candidate's lines of sight to ``points`` and their unsigned normals."""
+    sight = candidates[:, None, :] - points[None]
+    return (np.abs(np.einsum("cpk,pk->cp", sight, normals)) / np.maximum(np.linalg.norm(sight, axis=2), 1e-9)).mean(axis=1)
+
+
+def estimate_viewpoint(points: np.ndarray, voxel_size: float, seed: int = 0, samples: int = 3000) -> np.ndarray:
+    """A position (metres, the points' frame) from which the surfaces of ``points`` face the viewer
+    most squarely: where a depth camera that saw them may have stood. Normals oriented towards it
+    agree with those oriented towards the true camera on about 80-98 % of the points of the real
+    3DMatch and Kinect fragments whatever their pose, where the frame's origin stops being the
+    camera once a cloud is moved (docs/MODELS.md). A grid search over the bounding box grown by 1 m,
+    then 4 halving refinements, on ``samples`` seeded points of the ``voxel_size`` subsampling."""
+    import open3d as o3d
+
+    cloud = voxel_downsample(points, voxel_size)
+    if len(cloud.points) < 3:
+        return np.zeros(3)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel_size, max_nn=30))
+    keep = random_sample_indices(len(cloud.points), samples, seed)
+    sampled, normals = np.asarray(cloud.points)[keep], np.asarray(cloud.normals)[keep]
+    low, high = sampled.min(axis=0) - 1.0, sampled.max(axis=0) + 1.0
+    grid = np.stack(np.meshgrid(*[np.linspace(low[i], high[i], 10) for i in range(3)], indexing="ij"), axis=-1).reshape(-1, 3)
+    best = grid[np.argmax(_facing_score(grid, sampled, normals))]
+    step = (high - low) / 10.0
+    offsets = np.stack(np.meshgrid(*[np.linspace(-1.0, 1.0, 5)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    for _ in range(4):
+        candidates = best + offsets * step
+        best = candidates[np.argmax(_facing_score(candidates, sampled, normals))]
+        step = step / 2.0
+    return best

@@ -35,7 +35,7 @@ from dbenet_core.estimation import (
     root_mean_square,
 )
 from dbenet_core.features import describe
-from dbenet_core.geometry import adjoint, crop_range, make_transform, random_sample_indices
+from dbenet_core.geometry import adjoint, crop_range, estimate_viewpoint, make_transform, random_sample_indices
 from dbenet_core.matching import correspondences
 from dbenet_core.ransac import ransac
 
@@ -159,7 +159,12 @@ def compute_features(points: np.ndarray, config: RegistrationConfig, role: str =
         raise RegistrationError(f"{role}: no points within range [{voxel.min_range}, {voxel.max_range}] m of the sensor")
     preprocessed = time.perf_counter()
     origin = grid_centre(kept, DESCRIPTOR_GRID_VOXELS * config.voxel_size)
-    local_keypoints, descriptors = describe((kept - origin).astype(np.float32), config, viewpoint=-origin)
+    local = (kept - origin).astype(np.float32)
+    if config.descriptor.viewpoint == "estimate":
+        viewpoint = estimate_viewpoint(local, config.voxel_size, config.match.seed)
+    else:
+        viewpoint = -origin
+    local_keypoints, descriptors = describe(local, config, viewpoint=viewpoint)
     keypoints = local_keypoints.astype(np.float64) + origin
     if len(keypoints) < config.ransac.ransac_n:
         raise RegistrationError(

@@ -17,9 +17,10 @@ VOXEL = 0.08
 
 
 def fpfh_config(**sections) -> RegistrationConfig:
-    """Indoor preset at 8 cm voxels with the FPFH descriptor (no network weights needed)."""
+    """Indoor preset at 8 cm voxels with the FPFH descriptor (no network weights needed), normals
+    facing the frame origin: the terrain's clouds are in their sensor's frame."""
     config = with_voxel_size(indoor(), VOXEL)
-    return config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"), **sections)
+    return config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh", viewpoint="origin"), **sections)
 
 
 def synthetic_terrain(layout_seed: int = 0, sample_seed: int = 1, count: int = 10000) -> np.ndarray:

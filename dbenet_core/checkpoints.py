@@ -113,6 +113,12 @@ def _read_metadata(json_path: Path) -> dict[str, Any]:
     return meta
 
 
+def read_provenance(name_or_path: str | Path) -> dict[str, Any]:
+    """The ``provenance`` record of a shipped model name or a checkpoint path (empty when absent)."""
+    stem = WEIGHTS_DIR / str(name_or_path) if str(name_or_path) in SHIPPED_MODELS else name_or_path
+    return _read_metadata(_paths(stem)[1]).get("provenance", {})
+
+
 def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> FCGF:
     """The network of a shipped model name (``indoor``, ``outdoor``) or of a checkpoint path, in eval
     mode on ``device``. Raises :class:`CheckpointError` for an unknown or unavailable device."""

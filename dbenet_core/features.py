@@ -92,8 +92,8 @@ def fuse_descriptors(network: np.ndarray, fpfh: np.ndarray, weight: float) -> np
 def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """DBENet descriptors, one per voxel (keypoint: the voxel's centroid), from the model named (or
     checkpoint path) in the config: the network's 32-d unit descriptors, fused with FPFH at the same
-    keypoints (normals facing ``viewpoint``; 65-d) when the FPFH weight (the config's, else the
-    model's) is above 0."""
+    keypoints (normals facing ``viewpoint``; 65-d, or 64-d through the model's FPFH head:
+    :func:`invariant_part`) when the FPFH weight (the config's, else the model's) is above 0."""
     try:
         from dbenet_core.model.inference import extract_features
     except ImportError as error:
@@ -105,7 +105,20 @@ def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: n
     weight = model.config.fpfh_weight if weight is None else weight
     if weight == 0.0:
         return keypoints, network
-    return keypoints, fuse_descriptors(network, fpfh_at(to_open3d(keypoints), config, viewpoint), weight)
+    return keypoints, fuse_descriptors(network, invariant_part(model, keypoints, config, viewpoint), weight)
+
+
+def invariant_part(model, keypoints: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> np.ndarray:
+    """The hand-crafted columns' source at ``keypoints`` (normals facing ``viewpoint``): the model's
+    learned FPFH head on FPFH at its radii when it has one (:mod:`dbenet_core.model.fpfh_head`),
+    else the preset's 33-d FPFH."""
+    if not model.config.has_fpfh_head:
+        return fpfh_at(to_open3d(keypoints), config, viewpoint)
+    from dbenet_core.model.fpfh_head import describe_histograms, multiscale_fpfh
+
+    histograms = multiscale_fpfh(keypoints, model.config.voxel_size, model.config.fpfh_head_radius_factors,
+                                 model.config.fpfh_head_max_nn, viewpoint)
+    return describe_histograms(model.fpfh_head, histograms)
 
 
 def descriptor_model(config: RegistrationConfig):

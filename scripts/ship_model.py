@@ -36,6 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     provenance = {"step": record.get("step"), "training": training, "note": args.note,
                   "data": [fingerprint(root) for root in args.data],
                   "started_from": fingerprint(args.from_model) if args.from_model else None}
+    if "fpfh_head" in record:
+        provenance["fpfh_head"] = record["fpfh_head"]
     model = load_model(str(args.checkpoint))
     if args.fpfh_weight is not None:
         model.config = dataclasses.replace(model.config, fpfh_weight=args.fpfh_weight)

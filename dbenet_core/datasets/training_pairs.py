@@ -185,7 +185,8 @@ class PairDataset:
         return self.sample(index, 0)
 
 
-def _load_npz_points(path: Path) -> np.ndarray:
+def load_npz_points(path: Path) -> np.ndarray:
+    """The ``pcd`` points ``[N, 3]`` float32 of an FCGF 3DMatch training fragment (metres, world frame)."""
     try:
         with np.load(path) as data:
             points = np.asarray(data["pcd"], dtype=np.float32)
@@ -223,7 +224,7 @@ def threedmatch_records(root: Path, overlap_threshold: float = 0.30) -> list[Pai
 def threedmatch_dataset(root: Path, augment: AugmentConfig, seed: int = 0,
                         overlap_threshold: float = 0.30) -> PairDataset:
     """3DMatch-layout training pairs (real or synthetic) with augmentation."""
-    return PairDataset(threedmatch_records(root, overlap_threshold), augment, _load_npz_points, seed)
+    return PairDataset(threedmatch_records(root, overlap_threshold), augment, load_npz_points, seed)
 
 
 def _load_scan_points(path: Path) -> np.ndarray:

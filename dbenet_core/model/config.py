@@ -36,6 +36,12 @@ class ModelConfig:
     FPFH computed at the network's keypoints (:func:`dbenet_core.features.dbenet_features`). 0 is
     the network alone: FCGF / IMFNet checkpoints import with 0. The weight belongs to the model
     because it is chosen by measuring this network against FPFH (docs/MODELS.md).
+
+    ``fpfh_head_radius_factors`` (x ``voxel_size``, with ``fpfh_head_max_nn`` neighbours each), when
+    not empty, give the model a learned FPFH head (:mod:`dbenet_core.model.fpfh_head`, an MLP of
+    ``fpfh_head_hidden`` units to ``fpfh_head_channels``): the hand-crafted columns are then the
+    head's output on FPFH at those radii. Empty (the default, FCGF / IMFNet imports, older JSONs):
+    the preset's single-radius FPFH.
     """
 
     variant: Variant = "dbenet"
@@ -53,8 +59,13 @@ class ModelConfig:
     attention_head_channels: int = 128
     feedforward_mult: int = 4
     fpfh_weight: float = 0.0
+    fpfh_head_radius_factors: list[float] = field(default_factory=list)
+    fpfh_head_max_nn: list[int] = field(default_factory=list)
+    fpfh_head_hidden: int = 256
+    fpfh_head_channels: int = 32
 
     def __post_init__(self) -> None:
+        self._check_fpfh_head()
         if not 0.0 <= self.fpfh_weight < 1.0:
             raise ModelConfigError(f"fpfh_weight must be in [0, 1), got {self.fpfh_weight!r}")
         if self.variant not in VARIANTS:
@@ -67,6 +78,21 @@ class ModelConfig:
         if len(self.neighbor_limits) != 4 or min(self.neighbor_limits) < 1:
             raise ModelConfigError(f"neighbor_limits must be 4 positive counts, got {self.neighbor_limits}")
         self.neighbor_limits = [int(n) for n in self.neighbor_limits]
+
+    def _check_fpfh_head(self) -> None:
+        factors, limits = self.fpfh_head_radius_factors, self.fpfh_head_max_nn
+        if len(factors) != len(limits):
+            raise ModelConfigError(f"fpfh_head_radius_factors {factors} and fpfh_head_max_nn {limits} differ in length")
+        if any(not factor > 0 for factor in factors) or any(limit < 1 for limit in limits):
+            raise ModelConfigError(f"fpfh head radii must be positive and neighbour caps at least 1, got {factors} / {limits}")
+        if self.fpfh_head_hidden < 1 or self.fpfh_head_channels < 1:
+            raise ModelConfigError(f"fpfh head sizes must be positive, got {self.fpfh_head_hidden} / {self.fpfh_head_channels}")
+        self.fpfh_head_radius_factors = [float(factor) for factor in factors]
+        self.fpfh_head_max_nn = [int(limit) for limit in limits]
+
+    @property
+    def has_fpfh_head(self) -> bool:
+        return bool(self.fpfh_head_radius_factors)
 
     @classmethod
     def indoor(cls, variant: Variant = "dbenet") -> "ModelConfig":

@@ -16,6 +16,7 @@ from dbenet_core.kpconv.subsampling import check_points
 from dbenet_core.model.config import ModelConfig, ModelConfigError
 from dbenet_core.model.fusion import AttentionFusion
 from dbenet_core.model.kpfcn import KPFCN, KPFCNInput
+from dbenet_core.model.fpfh_head import FpfhHead
 from dbenet_core.model.sfcn import CHANNELS, SFCN
 from dbenet_core.sparse import SparseTensor, quantize
 
@@ -115,6 +116,8 @@ class FCGF(SFCN):
         super().__init__(config.in_channels, config.out_channels, config.conv1_kernel_size, config.bn_momentum)
         self.config = config
         self.frozen_groups: tuple[str, ...] = ()
+        self.fpfh_head = (FpfhHead(len(config.fpfh_head_radius_factors), config.fpfh_head_hidden, config.fpfh_head_channels)
+                          if config.has_fpfh_head else None)
 
     def fuse(self, s8: SparseTensor, batch: ModelInput) -> SparseTensor:
         """The stride-8 features passed to the decoder (FCGF: unchanged)."""

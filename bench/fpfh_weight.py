@@ -1,6 +1,11 @@
-"""Choose a LiDAR model's FPFH weight (``ModelConfig.fpfh_weight``) on training data, never on the yardstick.
+"""Choose a model's FPFH weight (``ModelConfig.fpfh_weight``) on training data, never on the yardstick.
 
     .venv/bin/python bench/fpfh_weight.py [--model outdoor] [--weights 0 0.5 0.7 0.8 0.9 0.95] [--poses 1]
+    .venv/bin/python bench/fpfh_weight.py --rooms ROOMS --model RUN/model [--weights 0.8 0.9 0.95 0.99]
+
+With ``--rooms`` (an FCGF 3DMatch training layout, e.g. synthetic rooms kept out of the model's
+training) the pairs are those rooms' overlapping fragments, registered with the indoor preset at the
+recorded pose and ``--poses`` random rotations (any axis) instead.
 
 Registers the pairs of the Hilti keyframes 0-19 (the training split of ../shared/data/train/hilti_os0;
 1, 2 and 4 keyframes apart, as the yardstick pairs 20-29) with the outdoor preset and the model fused
@@ -13,16 +18,25 @@ the shipped outdoor weight are in docs/MODELS.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core import yardstick  # noqa: E402
-from dbenet_core.config import DescriptorConfig, preset  # noqa: E402
+from dbenet_core.config import preset  # noqa: E402
+from dbenet_core.datasets.training_pairs import load_npz_points, threedmatch_records  # noqa: E402
 from dbenet_core.features import set_torch_threads  # noqa: E402
 
 TRAINING_FRAMES = range(0, 20)
+
+
+def room_pairs(root: Path) -> list[yardstick.RealPair]:
+    """The overlapping fragment pairs of a 3DMatch training layout as yardstick pairs (group ``rooms``)."""
+    records = threedmatch_records(root)
+    return [yardstick.RealPair("rooms", record.name, load_npz_points(record.source0), load_npz_points(record.source1),
+                               record.T_1_0) for record in records]
 
 
 def main() -> int:
@@ -31,17 +45,23 @@ def main() -> int:
     parser.add_argument("--model", default="outdoor", help="shipped name or checkpoint path")
     parser.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.5, 0.7, 0.8, 0.9, 0.95])
     parser.add_argument("--poses", type=int, default=1, help="random yaws per pair besides the recorded pose")
+    parser.add_argument("--rooms", type=Path, help="indoor: synthetic rooms (3DMatch training layout) instead of Hilti")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     set_torch_threads(args.threads)
-    base = preset("outdoor")
-    configs = {f"w={weight}": {"outdoor": base.replace(descriptor=DescriptorConfig(
-        model=args.model, fpfh_weight=weight, threads=args.threads))} for weight in args.weights}
-    configs["fpfh"] = {"outdoor": base.replace(descriptor=DescriptorConfig(name="fpfh", threads=args.threads))}
-    pairs = yardstick.load_pairs(args.shared_data, ("hilti",), hilti_frames=TRAINING_FRAMES)
+    setting = "indoor" if args.rooms else "outdoor"
+    base = preset(setting)
+    configs = {f"w={weight}": {setting: base.replace(descriptor=dataclasses.replace(
+        base.descriptor, model=args.model, fpfh_weight=weight, threads=args.threads))} for weight in args.weights}
+    configs["fpfh"] = {setting: base.replace(descriptor=dataclasses.replace(base.descriptor, name="fpfh", threads=args.threads))}
+    if args.rooms:
+        pairs = room_pairs(args.rooms)
+        where = f"the rooms under {args.rooms}"
+    else:
+        pairs = yardstick.load_pairs(args.shared_data, ("hilti",), hilti_frames=TRAINING_FRAMES)
+        where = f"the Hilti keyframes {TRAINING_FRAMES.start}-{TRAINING_FRAMES.stop - 1}"
     trials = yardstick.run_trials(pairs, configs, args.poses)
-    print(f"{len(pairs)} pairs of the Hilti keyframes {TRAINING_FRAMES.start}-{TRAINING_FRAMES.stop - 1}, "
-          f"model {args.model}")
+    print(f"{len(pairs)} pairs of {where}, model {args.model}")
     print(yardstick.render_markdown(yardstick.summarise(trials)))
     return 0
 

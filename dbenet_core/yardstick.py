@@ -27,6 +27,7 @@ accepted and ATE against the LIO poses.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -36,12 +37,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from dbenet_core.config import DescriptorConfig, RegistrationConfig, preset
+from dbenet_core.config import RegistrationConfig, preset
 from dbenet_core.features import set_torch_threads
 from dbenet_core.geometry import transform_errors, transform_points
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
 
-GROUP_SETTING = {"3dmatch": "indoor", "kinect": "indoor", "kitti": "outdoor", "hilti": "outdoor"}
+REAL_GROUPS = ("3dmatch", "kinect", "kitti", "hilti")
+# "rooms": synthetic training-layout rooms, only for choosing a model's FPFH weight (bench/fpfh_weight.py)
+GROUP_SETTING = {"3dmatch": "indoor", "kinect": "indoor", "kitti": "outdoor", "hilti": "outdoor", "rooms": "indoor"}
 PRECISE_LIMITS = (1.0, 0.3)
 LIDAR_MAX_SHIFT_M = 5.0
 HILTI_TEST_FRAMES = range(20, 30)
@@ -287,10 +290,10 @@ def descriptor_configs(models: dict[str, str | None], threads: int | None = None
     for setting in ("indoor", "outdoor"):
         base = preset(setting)
         model = models.get(setting) or base.descriptor.model
-        configs["dbenet"][setting] = base.replace(descriptor=DescriptorConfig(name="dbenet", model=model, threads=threads))
-        configs["network"][setting] = base.replace(descriptor=DescriptorConfig(
-            name="dbenet", model=model, threads=threads, fpfh_weight=0.0))
-        configs["fpfh"][setting] = base.replace(descriptor=DescriptorConfig(name="fpfh", threads=threads))
+        descriptor = dataclasses.replace(base.descriptor, model=model, threads=threads)
+        configs["dbenet"][setting] = base.replace(descriptor=dataclasses.replace(descriptor, name="dbenet"))
+        configs["network"][setting] = base.replace(descriptor=dataclasses.replace(descriptor, name="dbenet", fpfh_weight=0.0))
+        configs["fpfh"][setting] = base.replace(descriptor=dataclasses.replace(descriptor, name="fpfh"))
     return configs
 
 
@@ -308,7 +311,7 @@ def _pose_count(text: str) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``dbenet eval real``."""
     parser.add_argument("--shared-data", type=Path, default=Path("../shared/data"), help="the real data folder")
-    parser.add_argument("--groups", nargs="+", choices=sorted(GROUP_SETTING), default=list(GROUP_SETTING))
+    parser.add_argument("--groups", nargs="+", choices=sorted(REAL_GROUPS), default=list(REAL_GROUPS))
     parser.add_argument("--poses", type=_pose_count, default=10, help="random poses per pair, besides the recorded one")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--indoor-model", help="checkpoint for the indoor groups (default: the shipped 'indoor')")

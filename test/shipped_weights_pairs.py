@@ -15,12 +15,13 @@ Hilti keyframes: only frames 20-29 of ../shared/data/train/hilti_os0; frames 0-1
 from __future__ import annotations
 
 import os
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dbenet_core.config import DescriptorConfig, RefineConfig, RegistrationConfig, preset
+from dbenet_core.config import RefineConfig, RegistrationConfig, preset
 from dbenet_core.geometry import invert_transform, transform_errors, transform_points
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, inlier_ratio
@@ -78,7 +79,8 @@ def ransac_config(preset_name: str, fused: bool = False) -> RegistrationConfig:
     """The preset with the model under test and no ICP refinement: its network alone (FPFH weight 0),
     or, with ``fused``, its descriptor as registration uses it (the model's own FPFH weight)."""
     config = preset(preset_name)
-    descriptor = DescriptorConfig(name="dbenet", model=model_of(preset_name), fpfh_weight=None if fused else 0.0)
+    descriptor = dataclasses.replace(config.descriptor, name="dbenet", model=model_of(preset_name),
+                                     fpfh_weight=None if fused else 0.0)
     return config.replace(descriptor=descriptor, refine=RefineConfig(method="none"))
 
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.checkpoints import SHIPPED_MODELS, load_model, save_checkpoint
-from dbenet_core.config import DescriptorConfig, RefineConfig, RegistrationConfig, preset
+from dbenet_core.config import RefineConfig, RegistrationConfig, preset
 from dbenet_core.datasets.training_pairs import AugmentConfig, PairDataset, PairRecord
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError
 from dbenet_core.training.adapt_inputs import (
@@ -222,7 +222,7 @@ def held_out_mask(stamps: np.ndarray, fraction: float) -> np.ndarray:
 
 def _adapt_in(config: AdaptConfig, work: Path, model: str, setting: str, variant: str) -> dict:
     base = preset(setting)
-    registration = teacher_config(base.replace(descriptor=DescriptorConfig(model=model)), config)
+    registration = teacher_config(base.replace(descriptor=dataclasses.replace(base.descriptor, model=model)), config)
     scans = read_scans(config.bag, config.topic, base.voxel_size, config.max_scans, config.min_scans)
     digest = bag_sha256(config.bag)
     held_out = held_out_mask(scans.stamps, config.held_out_fraction)

@@ -37,6 +37,7 @@ from dbenet_core.checkpoints import load_model, read_provenance, save_checkpoint
 from dbenet_core.config import VIEWPOINT_MODES
 from dbenet_core.datasets.training_pairs import PairRecord, TrainingDataError, load_npz_points, threedmatch_records
 from dbenet_core.geometry import estimate_viewpoint, transform_points, voxel_downsample
+from dbenet_core.matching import nearest_neighbour_pairs
 from dbenet_core.model.fpfh_head import FpfhHead, multiscale_fpfh
 
 POSITIVE_RADIUS_VOXELS = 1.5
@@ -58,7 +59,7 @@ class HeadTrainingConfig:
     lr: float = 1e-3
     false_negative_radius: float = 0.1
     val_fraction: float = 0.1
-    val_every: int = 250
+    val_every: int = 500
     viewpoint: str = "estimate"
     seed: int = 0
 
@@ -137,7 +138,7 @@ def nearest_inlier_ratio(descriptors0: np.ndarray, descriptors1: np.ndarray, pai
     """Share of fragment-0 keypoints with a positive whose feature-space nearest neighbour in
     fragment 1 lies within 4 voxels of it under the ground truth."""
     rows = np.unique(pair.positives[:, 0])
-    _, nearest = cKDTree(descriptors1).query(descriptors0[rows], k=1)
+    nearest, _ = nearest_neighbour_pairs(descriptors0[rows], descriptors1)
     return float(np.mean(np.linalg.norm(points0_in_1[rows] - pair.points1[nearest], axis=1) < INLIER_RADIUS_VOXELS * voxel_size))
 
 

@@ -16,6 +16,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbenet_core.config import DescriptorConfig, preset
+from dbenet_core.config import preset
 from dbenet_core.datasets.training_pairs import AugmentConfig, kitti_dataset, threedmatch_dataset
 from dbenet_core.geometry import transform_errors
 from dbenet_core.io import read_points, read_transform
@@ -60,7 +61,7 @@ def evaluate_pair(name: str, source: np.ndarray, target: np.ndarray, T_target_so
     """Describe, match and register one pair with ``descriptor`` (``dbenet`` uses checkpoint ``model``,
     DBENet or FCGF); ``label`` names the descriptor in the result (default: ``descriptor``)."""
     base = preset(setting)
-    config = base.replace(descriptor=DescriptorConfig(name=descriptor, model=model))
+    config = base.replace(descriptor=dataclasses.replace(base.descriptor, name=descriptor, model=model))
     began = time.perf_counter()
     source_features = compute_features(source, config, "source")
     target_features = compute_features(target, config, "target")

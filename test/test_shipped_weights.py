@@ -2,14 +2,16 @@
 ceilings on the rotation / translation error, with each pair's preset and RANSAC only (no ICP).
 
 Two things are under test: the network alone (FPFH weight 0: ``LIMITS``, ``HILTI_MEAN_INLIER_RATIO_FLOOR``)
-and the descriptor as registration uses it (the model's own FPFH weight, outdoor 0.9: ``FUSED_LIMITS``).
+and the descriptor as registration uses it (the model's own FPFH weight, indoor 0.95 with its learned
+FPFH head, outdoor 0.9 with FPFH: ``FUSED_LIMITS``).
 
 The limits below were measured with ``scripts/measure_shipped_weights.py --fused [--untrained]``
 (2026-12-17 on 2 CPU cores, seed 0). Network-alone limits are set with a margin of 2-3x; the fused
 floors halfway (in ratio) between the trained and the untrained fused figures, because FPFH alone
 carries an untrained network's fusion through every pair (a ceiling on the pose error cannot tell
 them apart; the inlier ratio can). Indoor: indoor.safetensors sha256 45fdc35e9580a088... of commit
-9e6668e (FPFH weight 0). Outdoor: 269e0fcf3dd7faee..., the fine-tuned model of 2026-12-17 (step 2300)
+9e6668e (FPFH weight 0); since 2026-12-18 72add91833307b37..., the same network with a learned FPFH
+head at weight 0.95 (docs/MODELS.md, "The indoor model"). Outdoor: 269e0fcf3dd7faee..., the fine-tuned model of 2026-12-17 (step 2300)
 (docs/MODELS.md), FPFH weight 0.9 since commit ad8170e. When the weights change, run that
 script, put the new figures here with the date and the commit, and say them in the commit message.
 The figures each pair measured (IR, RE deg, TE m; untrained = a random-init network of the same
@@ -25,19 +27,27 @@ moved by under 1 %):
     hilti_25_to_24        0.1595  1.02  0.228      0.0447  15.2   2.39
     hilti_29_to_28        0.0886  20.0  1.55       0.0305  20.0   1.55
 
-    fused (outdoor 0.9)   shipped                  untrained
-    kitti_1_to_0          0.5967  0.314 0.072      0.3529  0.253  0.032
-    hilti_21_to_20        0.5342  1.27  0.065      0.3146  0.295  0.054
-    hilti_25_to_24        0.3004  1.10  0.144      0.1779  0.996  0.047
-    hilti_29_to_28        0.2934  0.801 0.152      0.1938  0.772  0.100
+    fused (indoor 0.95 with its head, outdoor 0.9)
+                          shipped                  untrained (network and head)
+    geotransformer_demo   0.2174  2.21  0.036      0.1797  1.08   0.027
+    redkitchen_5_to_0     0.3327  1.24  0.047      0.2414  0.67   0.014
+    kitti_1_to_0          0.5967  0.314 0.072      0.3542  0.281  0.034
+    hilti_21_to_20        0.5342  1.27  0.065      0.3181  0.467  0.098
+    hilti_25_to_24        0.3004  1.10  0.144      0.1653  0.538  0.070
+    hilti_29_to_28        0.2934  0.801 0.152      0.1750  1.43   0.076
+
+(the untrained outdoor figures moved when the indoor model gained a head: the untrained networks
+are drawn from one seeded stream, indoor first.)
 
 RANSAC seeds 1-4 gave 0.75-3.9 deg / 2-5 cm (geotransformer), 1.3-10.5 deg / 5-46 cm (redkitchen:
 seeds 1 and 2 fail) and 0.09-0.31 deg / 3-13 cm (KITTI) with the network alone; the test uses the
 presets' seed 0.
 
 Untrained weights fail every non-xfail limit test (network alone: IR 0.0132 / 0.0180 / 0.1279 / 0.0565
-/ 0.0447 / Hilti mean 0.044 under floors 0.025 / 0.029 / 0.26 / 0.15 / 0.08 / 0.09; fused: 0.353 / 0.315 /
-0.178 / 0.194 under 0.46 / 0.41 / 0.23 / 0.24). Run another checkpoint under these tests the same way:
+/ 0.0447 / Hilti mean 0.044 under floors 0.025 / 0.029 / 0.26 / 0.15 / 0.08 / 0.09; fused: 0.180 / 0.241 /
+0.354 / 0.318 / 0.165 / 0.175 under 0.195 / 0.28 / 0.46 / 0.41 / 0.23 / 0.24). The indoor fused floors
+sit at the geometric mean of trained and untrained: the head's margin over its untrained start is
+smaller at the recorded pose (the untrained head on multi-radius FPFH is already good there). Run another checkpoint under these tests the same way:
 ``DBENET_TEST_MODEL_INDOOR=path.safetensors DBENET_TEST_MODEL_OUTDOOR=path.safetensors pytest test/test_shipped_weights.py``.
 """
 
@@ -56,9 +66,12 @@ LIMITS = {
     "hilti_21_to_20": (0.15, 2.3, 0.25),
     "hilti_25_to_24": (0.08, 2.1, 0.46),
 }
-# The descriptor as registration uses it (outdoor: fused with FPFH by the model's weight): pair ->
+# The descriptor as registration uses it (indoor: the network fused with its learned FPFH head at 0.95;
+# outdoor: fused with FPFH at 0.9): pair ->
 # (inlier ratio floor, rotation ceiling deg, translation ceiling m); it registers all three Hilti pairs.
 FUSED_LIMITS = {
+    "geotransformer_demo": (0.195, 4.4, 0.07),
+    "redkitchen_5_to_0": (0.28, 2.5, 0.1),
     "kitti_1_to_0": (0.46, 0.8, 0.15),
     "hilti_21_to_20": (0.41, 2.6, 0.15),
     "hilti_25_to_24": (0.23, 2.2, 0.3),
@@ -122,7 +135,18 @@ RE_POSED = (137.0, (3.0, -2.0))
 RE_POSED_LIMITS = (2.5, 0.4, 0.14)  # rotation deg, translation m, inlier ratio floor
 
 
-@pytest.mark.parametrize("name", sorted(FUSED_LIMITS))
+def assert_registers_re_posed(shared_data, name: str, T_moved: np.ndarray, limits: tuple[float, float, float]) -> None:
+    """The shipped descriptor registers pair ``name`` with its source moved by ``T_moved``, accepted,
+    within ``limits`` (rotation deg, translation m ceilings, inlier ratio floor)."""
+    got = measure(PAIR_BY_NAME[name], FeatureCache(shared_data), fused=True, T_moved=T_moved)
+    max_rotation_deg, max_translation, floor = limits
+    summary = (f"{name} re-posed: RE {got.rotation_error_deg:.2f} deg, TE {got.translation_error_m:.3f} m, "
+               f"IR {got.inlier_ratio:.3f}, accepted {got.accepted}")
+    assert got.accepted and got.inlier_ratio >= floor, summary
+    assert got.rotation_error_deg <= max_rotation_deg and got.translation_error_m <= max_translation, summary
+
+
+@pytest.mark.parametrize("name", sorted(name for name in FUSED_LIMITS if PAIR_BY_NAME[name].preset == "outdoor"))
 def test_the_shipped_outdoor_descriptor_registers_the_pair_at_another_yaw_and_place(shared_data, one_torch_thread, name):
     from scipy.spatial.transform import Rotation
 
@@ -130,12 +154,28 @@ def test_the_shipped_outdoor_descriptor_registers_the_pair_at_another_yaw_and_pl
     T_moved = np.eye(4)
     T_moved[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
     T_moved[:2, 3] = shift
-    got = measure(PAIR_BY_NAME[name], FeatureCache(shared_data), fused=True, T_moved=T_moved)
-    max_rotation_deg, max_translation, floor = RE_POSED_LIMITS
-    summary = (f"{name} re-posed: RE {got.rotation_error_deg:.2f} deg, TE {got.translation_error_m:.3f} m, "
-               f"IR {got.inlier_ratio:.3f}, accepted {got.accepted}")
-    assert got.accepted and got.inlier_ratio >= floor, summary
-    assert got.rotation_error_deg <= max_rotation_deg and got.translation_error_m <= max_translation, summary
+    assert_registers_re_posed(shared_data, name, T_moved, RE_POSED_LIMITS)
+
+
+# A re-posed 3DMatch source (117 deg about a tilted axis through its centroid, so that the frame origin is
+# no longer its camera): the shipped descriptor measured 3.16 deg / 0.104 m / IR 0.235 (geotransformer)
+# and 1.35 deg / 0.047 m / IR 0.301 (redkitchen); the network alone (FPFH weight 0 under
+# DBENET_TEST_MODEL_INDOOR) fails both (135-157 deg, IR 0.000).
+INDOOR_RE_POSED_ROTVEC_DEG = (60.0, -90.0, 45.0)
+INDOOR_RE_POSED_LIMITS = (5.0, 0.15, 0.12)  # rotation deg, translation m, inlier ratio floor
+
+
+@pytest.mark.parametrize("name", ["geotransformer_demo", "redkitchen_5_to_0"])
+def test_the_shipped_indoor_descriptor_registers_the_fragment_at_any_rotation(shared_data, one_torch_thread, name):
+    from scipy.spatial.transform import Rotation
+
+    from dbenet_core.io import read_points
+
+    source = read_points(shared_data / PAIR_BY_NAME[name].source)[:, :3]
+    T_moved = np.eye(4)
+    T_moved[:3, :3] = Rotation.from_rotvec(INDOOR_RE_POSED_ROTVEC_DEG, degrees=True).as_matrix()
+    T_moved[:3, 3] = source.mean(axis=0) - T_moved[:3, :3] @ source.mean(axis=0)
+    assert_registers_re_posed(shared_data, name, T_moved, INDOOR_RE_POSED_LIMITS)
 
 
 def test_shipped_outdoor_weights_match_hilti_keyframes_better_than_chance(figures):

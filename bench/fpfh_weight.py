@@ -26,17 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core import yardstick  # noqa: E402
 from dbenet_core.config import preset  # noqa: E402
-from dbenet_core.datasets.training_pairs import load_npz_points, threedmatch_records  # noqa: E402
 from dbenet_core.features import set_torch_threads  # noqa: E402
 
 TRAINING_FRAMES = range(0, 20)
-
-
-def room_pairs(root: Path) -> list[yardstick.RealPair]:
-    """The overlapping fragment pairs of a 3DMatch training layout as yardstick pairs (group ``rooms``)."""
-    records = threedmatch_records(root)
-    return [yardstick.RealPair("rooms", record.name, load_npz_points(record.source0), load_npz_points(record.source1),
-                               record.T_1_0) for record in records]
 
 
 def main() -> int:
@@ -55,7 +47,7 @@ def main() -> int:
         base.descriptor, model=args.model, fpfh_weight=weight, threads=args.threads))} for weight in args.weights}
     configs["fpfh"] = {setting: base.replace(descriptor=dataclasses.replace(base.descriptor, name="fpfh", threads=args.threads))}
     if args.rooms:
-        pairs = room_pairs(args.rooms)
+        pairs = yardstick.room_pairs(args.rooms)
         where = f"the rooms under {args.rooms}"
     else:
         pairs = yardstick.load_pairs(args.shared_data, ("hilti",), hilti_frames=TRAINING_FRAMES)

@@ -1,13 +1,15 @@
 """How far a descriptor tolerates rotation: inlier ratio against the rotation angle on the real 3DMatch pairs.
 
-    .venv/bin/python bench/rotation_tolerance.py [--angles 0 15 30 90 180] [--thicken 0]
+    .venv/bin/python bench/rotation_tolerance.py [--angles 0 15 30 90 180] [--thicken 0] [--rooms ROOMS --pairs 2]
 
 Each source fragment is turned about its centroid by each angle (about a seeded random axis) and
 registered to its target with the indoor preset (``dbenet``: the shipped ``indoor`` model as
 shipped; ``fpfh``); printed: the inlier ratio of the matches (10 cm under the ground truth).
 ``--thicken K`` adds K copies of both clouds jittered by up to ``--jitter`` metres per axis before
 describing them (a test of how much of a network's loss under rotation comes from resampling the
-pre-voxelised fragments). Figures behind docs/MODELS.md ("Against the targets").
+pre-voxelised fragments). ``--rooms`` takes the first ``--pairs`` pairs of an FCGF 3DMatch training
+layout (synthetic rooms) instead, and ``--network-alone`` describes with the model's network only.
+Figures behind docs/MODELS.md ("Against the targets", "The indoor model").
 """
 
 from __future__ import annotations
@@ -50,6 +52,9 @@ def main() -> int:
     parser.add_argument("--angles", type=float, nargs="+", default=[0, 15, 30, 45, 60, 90, 180])
     parser.add_argument("--thicken", type=int, default=0)
     parser.add_argument("--jitter", type=float, default=0.0125)
+    parser.add_argument("--rooms", type=Path, help="synthetic rooms (3DMatch training layout) instead of 3DMatch")
+    parser.add_argument("--pairs", type=int, default=2, help="with --rooms: how many of their pairs")
+    parser.add_argument("--network-alone", action="store_true", help="dbenet: the network without its FPFH part")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     set_torch_threads(args.threads)
@@ -57,8 +62,9 @@ def main() -> int:
     rng = np.random.default_rng(0)
     print("| pair | descriptor | " + " | ".join(f"{a:g} deg" for a in args.angles) + " |")
     print("|---|---|" + "---|" * len(args.angles))
-    for pair in yardstick.load_pairs(args.shared_data, ("3dmatch",)):
-        for label in ("dbenet", "fpfh"):
+    pairs = yardstick.room_pairs(args.rooms)[: args.pairs] if args.rooms else yardstick.load_pairs(args.shared_data, ("3dmatch",))
+    for pair in pairs:
+        for label in ("network" if args.network_alone else "dbenet", "fpfh"):
             config = configs[label]["indoor"]
             target = compute_features(thickened(pair.target, args.thicken, args.jitter, 1), config)
             ratios = []

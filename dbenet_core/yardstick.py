@@ -158,6 +158,15 @@ def load_pairs(shared_data: Path, groups: tuple[str, ...], hilti_frames: range =
     return pairs
 
 
+def room_pairs(root: Path) -> list[RealPair]:
+    """The overlapping fragment pairs of an FCGF 3DMatch training layout (e.g. synthetic rooms kept
+    out of a model's training) as pairs of group ``rooms``, for choosing weights, never for the yardstick."""
+    from dbenet_core.datasets.training_pairs import load_npz_points, threedmatch_records
+
+    return [RealPair("rooms", record.name, load_npz_points(record.source0), load_npz_points(record.source1), record.T_1_0)
+            for record in threedmatch_records(root)]
+
+
 def random_pose(setting: str, source: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A 4 x 4 re-posing of ``source``: any rotation about its centroid (indoor), or a yaw about the
     sensor origin and a horizontal shift of up to ``LIDAR_MAX_SHIFT_M`` metres (outdoor)."""

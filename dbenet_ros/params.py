@@ -132,6 +132,9 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     Spec("fpfh_weight", "Share of FPFH in the dbenet descriptor, in [0, 1) (0: the network alone; "
          "-1: the model's own, recorded in its JSON)", "descriptor", "fpfh_weight", (-1.0, 0.999),
          to_field=_weight_or_none, from_field=_none_to_negative),
+    Spec("viewpoint", "Where FPFH normals face: origin (the cloud's frame is its sensor's) or estimate "
+         "(estimated from the cloud: for clouds in a map or re-posed frame)", "descriptor", "viewpoint",
+         choices=("origin", "estimate")),
     Spec("min_range", "Points closer than this to the sensor are dropped (metres)", "voxel", "min_range", (0.0, 1e4)),
     Spec("max_range", "Points farther than this from the sensor are dropped (metres, .inf: none)", "voxel",
          "max_range", (0.0, INF)),

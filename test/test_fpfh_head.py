@@ -168,3 +168,21 @@ def test_train_head_command_writes_the_model_with_its_head_and_refuses_bad_input
     assert "no pair lists" in capsys.readouterr().err
     assert cli_main(["train-head", "--root", str(tiny_rooms), "--out", str(out), "--fpfh-weight", "1.0"]) == 2
     assert "--fpfh-weight" in capsys.readouterr().err
+
+
+def test_a_model_with_a_head_describes_sparse_and_flat_clouds_without_failing(tmp_path):
+    from dbenet_core.registration import RegistrationError
+
+    torch.manual_seed(0)
+    weights_path, _ = save_checkpoint(build_model(dataclasses.replace(ModelConfig.indoor(), fpfh_weight=0.9, **HEAD)),
+                                      tmp_path / "head")
+    config = indoor()
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(weights_path)))
+    rng = np.random.default_rng(0)
+    flat = np.c_[rng.uniform(0, 1, (3000, 2)), np.zeros(3000)]  # a plane: no FPFH structure, degenerate viewpoint
+    sparse = rng.uniform(0, 5, (40, 3))  # points without neighbours inside the FPFH radii: zero histograms
+    for cloud in (flat, sparse):
+        features = compute_features(cloud, config)
+        assert np.isfinite(features.descriptors).all() and len(features.descriptors) == len(features.keypoints)
+    with pytest.raises(RegistrationError, match="keypoints"):
+        compute_features(np.zeros((2, 3)), config)

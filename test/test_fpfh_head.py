@@ -186,3 +186,19 @@ def test_a_model_with_a_head_describes_sparse_and_flat_clouds_without_failing(tm
         assert np.isfinite(features.descriptors).all() and len(features.descriptors) == len(features.keypoints)
     with pytest.raises(RegistrationError, match="keypoints"):
         compute_features(np.zeros((2, 3)), config)
+
+
+def test_train_head_reads_kitti_scans_and_describes_them_from_the_sensor(tmp_path, capsys):
+    from dbenet_core.synthetic import generate_drive, write_kitti_sequence
+
+    drive = generate_drive(num_scans=8, seed=3, azimuth_resolution_deg=0.8)
+    write_kitti_sequence(drive, tmp_path / "drive", "00")
+    out = tmp_path / "run"
+    assert cli_main(["train-head", "--dataset", "kitti", "--root", str(tmp_path / "drive"), "--model", "outdoor",
+                     "--min-distance", "2", "--out", str(out), "--steps", "10", "--no-progress"]) == 0
+    model = load_model(out / "model.safetensors")
+    assert model.config.has_fpfh_head and model.config.voxel_size == 0.3
+    assert model.config.fpfh_weight == load_model("outdoor").config.fpfh_weight  # kept when not given
+    training = json.loads((out / "model.json").read_text())["provenance"]["fpfh_head"]["training"]
+    assert training["viewpoint"] == "origin"
+    capsys.readouterr()

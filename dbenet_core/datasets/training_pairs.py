@@ -227,7 +227,8 @@ def threedmatch_dataset(root: Path, augment: AugmentConfig, seed: int = 0,
     return PairDataset(threedmatch_records(root, overlap_threshold), augment, load_npz_points, seed)
 
 
-def _load_scan_points(path: Path) -> np.ndarray:
+def load_scan_points(path: Path) -> np.ndarray:
+    """The ``[N, 3]`` points of a KITTI ``.bin`` scan (metres, sensor frame)."""
     return read_velodyne_bin(path)[:, :3]
 
 
@@ -264,4 +265,4 @@ def kitti_records(root: Path, sequences: Sequence[str] | None = None, min_distan
 def kitti_dataset(root: Path, augment: AugmentConfig, seed: int = 0, min_distance: float = 10.0,
                   sequences: Sequence[str] | None = None) -> PairDataset:
     """KITTI-layout training pairs (real or synthetic drives) with augmentation."""
-    return PairDataset(kitti_records(root, sequences, min_distance), augment, _load_scan_points, seed)
+    return PairDataset(kitti_records(root, sequences, min_distance), augment, load_scan_points, seed)

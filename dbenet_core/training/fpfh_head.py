@@ -1,14 +1,16 @@
 """``dbenet train-head``: train a model's learned FPFH head (:mod:`dbenet_core.model.fpfh_head`).
 
     dbenet train-head --root ROOMS --model indoor --out runs/head --steps 4000 --fpfh-weight 0.95
+    dbenet train-head --dataset kitti --root DRIVES --model outdoor --min-distance 2.5 --out runs/head_outdoor
 
-Each fragment of an FCGF 3DMatch training layout is described once, as registration describes it:
+Each fragment of an FCGF 3DMatch training layout (or scan of a KITTI odometry layout, paired with
+the first later scan ``--min-distance`` metres away) is described once, as registration describes it:
 keypoints at its voxel centroids, normals facing :func:`~dbenet_core.geometry.estimate_viewpoint`
-(or the frame origin with ``--viewpoint origin``), FPFH at the head's radii; the rows are cached in
+(or the frame origin with ``--viewpoint origin``, the default for KITTI scans), FPFH at the head's radii; the rows are cached in
 ``--cache``. Positives are keypoints within 1.5 voxels of each other under the ground truth. The
 loss is InfoNCE (temperature ``temperature``) over ``correspondences`` positives per pair, in both
-directions, with the other positives as negatives except those within ``false_negative_radius``
-(metres) of the anchor's partner. The last ``val_fraction`` of the pairs (the last rooms of the
+directions, with the other positives as negatives except those within ``false_negative_voxels``
+voxels of the anchor's partner. The last ``val_fraction`` of the pairs (the last rooms of the
 sorted lists) is held out: its nearest-neighbour inlier ratio (a match within 4 voxels) is logged
 next to that of the untrained control (the same FPFH rows, each radius unit-normalised and
 concatenated), in ``head_metrics.csv`` and ``head_curves.png``.
@@ -35,7 +37,8 @@ from tqdm import tqdm
 
 from dbenet_core.checkpoints import load_model, read_provenance, save_checkpoint
 from dbenet_core.config import VIEWPOINT_MODES
-from dbenet_core.datasets.training_pairs import PairRecord, TrainingDataError, load_npz_points, threedmatch_records
+from dbenet_core.datasets.training_pairs import (PairRecord, TrainingDataError, kitti_records, load_npz_points,
+                                                load_scan_points, threedmatch_records)
 from dbenet_core.geometry import estimate_viewpoint, transform_points, voxel_downsample
 from dbenet_core.matching import nearest_neighbour_pairs
 from dbenet_core.model.fpfh_head import FpfhHead, multiscale_fpfh
@@ -46,7 +49,7 @@ INLIER_RADIUS_VOXELS = 4.0
 
 @dataclass
 class HeadTrainingConfig:
-    """Head architecture (radii in voxels) and optimisation; ``false_negative_radius`` in metres."""
+    """Head architecture and optimisation; radii and ``false_negative_voxels`` in voxels."""
 
     radius_factors: list[float] = field(default_factory=lambda: [5.0, 10.0, 20.0])
     max_nn: list[int] = field(default_factory=lambda: [100, 100, 100])
@@ -57,7 +60,7 @@ class HeadTrainingConfig:
     correspondences: int = 512
     temperature: float = 0.07
     lr: float = 1e-3
-    false_negative_radius: float = 0.1
+    false_negative_voxels: float = 4.0
     val_fraction: float = 0.1
     val_every: int = 500
     viewpoint: str = "estimate"
@@ -92,13 +95,17 @@ def fragment_histograms(points: np.ndarray, voxel_size: float, config: HeadTrain
     return keypoints.astype(np.float32), multiscale_fpfh(keypoints, voxel_size, config.radius_factors, config.max_nn, viewpoint)
 
 
+def _load_points(path: Path) -> np.ndarray:
+    return load_scan_points(path) if path.suffix == ".bin" else load_npz_points(path)
+
+
 def _cached_histograms(path: Path, cache: Path, voxel_size: float, config: HeadTrainingConfig) -> tuple[np.ndarray, np.ndarray]:
     key = json.dumps([str(path.resolve()), voxel_size, config.radius_factors, config.max_nn, config.viewpoint, config.seed])
     cached = cache / f"{path.stem}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz"
     if cached.is_file():
         with np.load(cached) as data:
             return data["points"], data["histograms"].astype(np.float32)
-    points, histograms = fragment_histograms(load_npz_points(path), voxel_size, config)
+    points, histograms = fragment_histograms(_load_points(path), voxel_size, config)
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(cached, points=points, histograms=histograms.astype(np.float16))
     return points, histograms
@@ -119,14 +126,15 @@ def build_pairs(records: list[PairRecord], cache: Path, voxel_size: float, confi
     return pairs
 
 
-def info_nce(head: FpfhHead, pair: HeadPair, config: HeadTrainingConfig, rng: np.random.Generator) -> torch.Tensor:
+def info_nce(head: FpfhHead, pair: HeadPair, voxel_size: float, config: HeadTrainingConfig,
+             rng: np.random.Generator) -> torch.Tensor:
     """Symmetric InfoNCE over ``config.correspondences`` random positives of ``pair``."""
     chosen = pair.positives[rng.choice(len(pair.positives), min(config.correspondences, len(pair.positives)), replace=False)]
     anchors = head(torch.as_tensor(pair.histograms0[chosen[:, 0]]))
     partners = head(torch.as_tensor(pair.histograms1[chosen[:, 1]]))
     logits = anchors @ partners.T / config.temperature
     partner_points = torch.as_tensor(pair.points1[chosen[:, 1]])
-    near = torch.cdist(partner_points, partner_points) < config.false_negative_radius
+    near = torch.cdist(partner_points, partner_points) < config.false_negative_voxels * voxel_size
     near.fill_diagonal_(False)
     logits = logits.masked_fill(near, -1e4)
     targets = torch.arange(len(chosen))
@@ -168,7 +176,7 @@ def train_head(pairs: list[HeadPair], voxel_size: float, config: HeadTrainingCon
     for step in tqdm(range(1, config.steps + 1), desc="training head", unit="step", disable=not progress):
         head.train()
         chosen = rng.choice(len(train_pairs), config.pairs_per_step)
-        loss = sum(info_nce(head, train_pairs[i], config, rng) for i in chosen) / config.pairs_per_step
+        loss = sum(info_nce(head, train_pairs[i], voxel_size, config, rng) for i in chosen) / config.pairs_per_step
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
@@ -191,7 +199,7 @@ def _validate(head: FpfhHead, pairs: list[HeadPair], points0_in_1: list[np.ndarr
               config: HeadTrainingConfig) -> dict[str, float]:
     head.eval()
     rng = np.random.default_rng(config.seed + 1)
-    losses = [float(info_nce(head, pair, config, rng)) for pair in pairs]
+    losses = [float(info_nce(head, pair, voxel_size, config, rng)) for pair in pairs]
     ratios = [nearest_inlier_ratio(head(torch.as_tensor(p.histograms0)).numpy(), head(torch.as_tensor(p.histograms1)).numpy(),
                                    p, voxel_size, q) for p, q in zip(pairs, points0_in_1)]
     return {"val_loss": float(np.mean(losses)), "val_inlier_ratio": float(np.mean(ratios))}
@@ -233,14 +241,18 @@ def plot_curves(rows: list[dict[str, float]], path: Path) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``train-head`` options to ``parser``."""
     defaults = HeadTrainingConfig()
-    parser.add_argument("--root", type=Path, required=True, help="FCGF 3DMatch training layout (real or synthetic)")
+    parser.add_argument("--dataset", choices=["threedmatch", "kitti"], default="threedmatch",
+                        help="layout of --root: FCGF 3DMatch training fragments or KITTI odometry")
+    parser.add_argument("--root", type=Path, required=True, help="training data root (real or synthetic)")
+    parser.add_argument("--min-distance", type=float, default=10.0, help="KITTI: metres between paired scans")
     parser.add_argument("--model", default="indoor", help="model to attach the head to: shipped name or checkpoint")
     parser.add_argument("--out", type=Path, required=True, help="output folder (model.safetensors + JSON, metrics, curves)")
     parser.add_argument("--cache", type=Path, help="FPFH cache folder (default OUT/fpfh_cache)")
     parser.add_argument("--steps", type=int, default=defaults.steps)
     parser.add_argument("--fpfh-weight", type=float, help="the output model's FPFH weight (default: the input model's)")
-    parser.add_argument("--viewpoint", choices=VIEWPOINT_MODES, default=defaults.viewpoint,
-                        help="where the normals face: as the preset that will use the model")
+    parser.add_argument("--viewpoint", choices=VIEWPOINT_MODES,
+                        help="where the normals face, as the preset that will use the model does "
+                             "(default: estimate for threedmatch, origin for kitti)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--no-progress", action="store_true")
@@ -252,13 +264,15 @@ def main(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     try:
-        config = HeadTrainingConfig(steps=args.steps, viewpoint=args.viewpoint, seed=args.seed)
+        viewpoint = args.viewpoint or ("origin" if args.dataset == "kitti" else "estimate")
+        config = HeadTrainingConfig(steps=args.steps, viewpoint=viewpoint, seed=args.seed)
         model = load_model(args.model)
         if args.fpfh_weight is not None and not 0.0 < args.fpfh_weight < 1.0:
             raise ValueError(f"--fpfh-weight must be in (0, 1), got {args.fpfh_weight}")
         voxel_size = model.config.voxel_size
-        pairs = build_pairs(threedmatch_records(args.root), args.cache or args.out / "fpfh_cache", voxel_size, config,
-                            not args.no_progress)
+        records = (kitti_records(args.root, min_distance=args.min_distance) if args.dataset == "kitti"
+                   else threedmatch_records(args.root))
+        pairs = build_pairs(records, args.cache or args.out / "fpfh_cache", voxel_size, config, not args.no_progress)
         head, rows = train_head(pairs, voxel_size, config, not args.no_progress)
     except (InputError, ValueError) as error:
         print(f"dbenet train-head: {error}", file=sys.stderr)

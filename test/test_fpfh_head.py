@@ -195,9 +195,11 @@ def test_train_head_reads_kitti_scans_and_describes_them_from_the_sensor(tmp_pat
     write_kitti_sequence(drive, tmp_path / "drive", "00")
     out = tmp_path / "run"
     assert cli_main(["train-head", "--dataset", "kitti", "--root", str(tmp_path / "drive"), "--model", "outdoor",
-                     "--min-distance", "2", "--out", str(out), "--steps", "10", "--no-progress"]) == 0
+                     "--min-distance", "2", "--out", str(out), "--steps", "10", "--hidden", "8", "--channels", "4",
+                     "--no-progress"]) == 0
     model = load_model(out / "model.safetensors")
     assert model.config.has_fpfh_head and model.config.voxel_size == 0.3
+    assert (model.config.fpfh_head_hidden, model.config.fpfh_head_channels) == (8, 4)
     assert model.config.fpfh_weight == load_model("outdoor").config.fpfh_weight  # kept when not given
     training = json.loads((out / "model.json").read_text())["provenance"]["fpfh_head"]["training"]
     assert training["viewpoint"] == "origin"

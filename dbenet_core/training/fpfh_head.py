@@ -249,6 +249,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder (model.safetensors + JSON, metrics, curves)")
     parser.add_argument("--cache", type=Path, help="FPFH cache folder (default OUT/fpfh_cache)")
     parser.add_argument("--steps", type=int, default=defaults.steps)
+    parser.add_argument("--hidden", type=int, default=defaults.hidden, help="units of the head's two hidden layers")
+    parser.add_argument("--channels", type=int, default=defaults.channels, help="descriptor length of the head")
     parser.add_argument("--fpfh-weight", type=float, help="the output model's FPFH weight (default: the input model's)")
     parser.add_argument("--viewpoint", choices=VIEWPOINT_MODES,
                         help="where the normals face, as the preset that will use the model does "
@@ -265,7 +267,8 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     try:
         viewpoint = args.viewpoint or ("origin" if args.dataset == "kitti" else "estimate")
-        config = HeadTrainingConfig(steps=args.steps, viewpoint=viewpoint, seed=args.seed)
+        config = HeadTrainingConfig(steps=args.steps, hidden=args.hidden, channels=args.channels, viewpoint=viewpoint,
+                                    seed=args.seed)
         model = load_model(args.model)
         if args.fpfh_weight is not None and not 0.0 < args.fpfh_weight < 1.0:
             raise ValueError(f"--fpfh-weight must be in (0, 1), got {args.fpfh_weight}")

@@ -37,6 +37,12 @@ def _check_optional_count(name: str, value: Any) -> None:
         raise ConfigError(f"{name} must be None or an integer of at least 1, got {value!r}")
 
 
+def check_viewpoint_mode(name: str, value: Any) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is one of :data:`VIEWPOINT_MODES`."""
+    if value not in VIEWPOINT_MODES:
+        raise ConfigError(f"{name} must be one of {VIEWPOINT_MODES}, got {value!r}")
+
+
 @dataclass
 class VoxelConfig:
     """Input conditioning: voxel size and range / size limits, all in metres."""
@@ -84,8 +90,7 @@ class DescriptorConfig:
 
     def __post_init__(self) -> None:
         _check_optional_count("descriptor.threads", self.threads)
-        if self.viewpoint not in VIEWPOINT_MODES:
-            raise ConfigError(f"descriptor.viewpoint must be one of {VIEWPOINT_MODES}, got {self.viewpoint!r}")
+        check_viewpoint_mode("descriptor.viewpoint", self.viewpoint)
         if self.fpfh_weight is not None and not 0.0 <= self.fpfh_weight < 1.0:
             raise ConfigError(f"descriptor.fpfh_weight must be None or in [0, 1), got {self.fpfh_weight!r}")
 

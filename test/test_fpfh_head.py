@@ -133,12 +133,13 @@ def tiny_rooms(tmp_path_factory):
 
 
 def test_head_training_beats_its_untrained_start_on_held_out_pairs(tiny_rooms, tmp_path):
-    from dbenet_core.datasets.training_pairs import threedmatch_records
+    from dbenet_core.datasets.training_pairs import load_npz_points, threedmatch_records
     from dbenet_core.model.fpfh_head import FpfhHead
 
     config = HeadTrainingConfig(radius_factors=[5.0, 10.0], max_nn=[100, 100], hidden=32, channels=16, steps=150,
                                 correspondences=128, val_fraction=0.25, val_every=50)
-    pairs = build_pairs(threedmatch_records(tiny_rooms), tmp_path / "cache", 0.05, config, progress=False)
+    pairs = build_pairs(threedmatch_records(tiny_rooms), load_npz_points, tmp_path / "cache", 0.05, config,
+                        progress=False)
     assert len(pairs) >= 4
     head, rows = train_head(pairs, 0.05, config, progress=False)
     assert [row["step"] for row in rows] == [50, 100, 150]
@@ -168,6 +169,8 @@ def test_train_head_command_writes_the_model_with_its_head_and_refuses_bad_input
     assert "no pair lists" in capsys.readouterr().err
     assert cli_main(["train-head", "--root", str(tiny_rooms), "--out", str(out), "--fpfh-weight", "1.0"]) == 2
     assert "--fpfh-weight" in capsys.readouterr().err
+    assert cli_main(["train-head", "--root", str(tiny_rooms), "--out", str(out), "--hidden", "0"]) == 2
+    assert "fpfh head sizes must be positive" in capsys.readouterr().err
 
 
 def test_a_model_with_a_head_describes_sparse_and_flat_clouds_without_failing(tmp_path):

@@ -22,6 +22,19 @@ class ModelConfigError(InputError):
     """A model configuration that cannot describe a network (bad variant, sizes or limits)."""
 
 
+def check_fpfh_head(radius_factors: list[float], max_nn: list[int], hidden: int, channels: int
+                    ) -> tuple[list[float], list[int]]:
+    """The FPFH head's radii (voxels) and neighbour caps as floats / ints, or :class:`ModelConfigError`
+    when they differ in length, a radius is not positive, a cap or a size is below 1."""
+    if len(radius_factors) != len(max_nn):
+        raise ModelConfigError(f"fpfh_head_radius_factors {radius_factors} and fpfh_head_max_nn {max_nn} differ in length")
+    if any(not factor > 0 for factor in radius_factors) or any(limit < 1 for limit in max_nn):
+        raise ModelConfigError(f"fpfh head radii must be positive and neighbour caps at least 1, got {radius_factors} / {max_nn}")
+    if hidden < 1 or channels < 1:
+        raise ModelConfigError(f"fpfh head sizes must be positive, got {hidden} / {channels}")
+    return [float(factor) for factor in radius_factors], [int(limit) for limit in max_nn]
+
+
 @dataclass
 class ModelConfig:
     """Architecture of DBENet (``variant="dbenet"``) or its SFCN-only FCGF variant (``"fcgf"``).
@@ -65,7 +78,8 @@ class ModelConfig:
     fpfh_head_channels: int = 32
 
     def __post_init__(self) -> None:
-        self._check_fpfh_head()
+        self.fpfh_head_radius_factors, self.fpfh_head_max_nn = check_fpfh_head(
+            self.fpfh_head_radius_factors, self.fpfh_head_max_nn, self.fpfh_head_hidden, self.fpfh_head_channels)
         if not 0.0 <= self.fpfh_weight < 1.0:
             raise ModelConfigError(f"fpfh_weight must be in [0, 1), got {self.fpfh_weight!r}")
         if self.variant not in VARIANTS:
@@ -78,17 +92,6 @@ class ModelConfig:
         if len(self.neighbor_limits) != 4 or min(self.neighbor_limits) < 1:
             raise ModelConfigError(f"neighbor_limits must be 4 positive counts, got {self.neighbor_limits}")
         self.neighbor_limits = [int(n) for n in self.neighbor_limits]
-
-    def _check_fpfh_head(self) -> None:
-        factors, limits = self.fpfh_head_radius_factors, self.fpfh_head_max_nn
-        if len(factors) != len(limits):
-            raise ModelConfigError(f"fpfh_head_radius_factors {factors} and fpfh_head_max_nn {limits} differ in length")
-        if any(not factor > 0 for factor in factors) or any(limit < 1 for limit in limits):
-            raise ModelConfigError(f"fpfh head radii must be positive and neighbour caps at least 1, got {factors} / {limits}")
-        if self.fpfh_head_hidden < 1 or self.fpfh_head_channels < 1:
-            raise ModelConfigError(f"fpfh head sizes must be positive, got {self.fpfh_head_hidden} / {self.fpfh_head_channels}")
-        self.fpfh_head_radius_factors = [float(factor) for factor in factors]
-        self.fpfh_head_max_nn = [int(limit) for limit in limits]
 
     @property
     def has_fpfh_head(self) -> bool:

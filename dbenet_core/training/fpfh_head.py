@@ -29,6 +29,7 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -36,11 +37,12 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from dbenet_core.checkpoints import load_model, read_provenance, save_checkpoint
-from dbenet_core.config import VIEWPOINT_MODES
+from dbenet_core.config import VIEWPOINT_MODES, ViewpointMode, check_viewpoint_mode
 from dbenet_core.datasets.training_pairs import (PairRecord, TrainingDataError, kitti_records, load_npz_points,
                                                 load_scan_points, threedmatch_records)
 from dbenet_core.geometry import estimate_viewpoint, transform_points, voxel_downsample
 from dbenet_core.matching import nearest_neighbour_pairs
+from dbenet_core.model.config import check_fpfh_head
 from dbenet_core.model.fpfh_head import FpfhHead, multiscale_fpfh
 
 POSITIVE_RADIUS_VOXELS = 1.5
@@ -63,12 +65,12 @@ class HeadTrainingConfig:
     false_negative_voxels: float = 4.0
     val_fraction: float = 0.1
     val_every: int = 500
-    viewpoint: str = "estimate"
+    viewpoint: ViewpointMode = "estimate"
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.viewpoint not in VIEWPOINT_MODES:
-            raise ValueError(f"viewpoint must be one of {VIEWPOINT_MODES}, got {self.viewpoint!r}")
+        check_viewpoint_mode("viewpoint", self.viewpoint)
+        self.radius_factors, self.max_nn = check_fpfh_head(self.radius_factors, self.max_nn, self.hidden, self.channels)
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         for name in ("steps", "pairs_per_step", "correspondences", "val_every"):
@@ -95,29 +97,27 @@ def fragment_histograms(points: np.ndarray, voxel_size: float, config: HeadTrain
     return keypoints.astype(np.float32), multiscale_fpfh(keypoints, voxel_size, config.radius_factors, config.max_nn, viewpoint)
 
 
-def _load_points(path: Path) -> np.ndarray:
-    return load_scan_points(path) if path.suffix == ".bin" else load_npz_points(path)
-
-
-def _cached_histograms(path: Path, cache: Path, voxel_size: float, config: HeadTrainingConfig) -> tuple[np.ndarray, np.ndarray]:
+def _cached_histograms(path: Path, load: Callable[[Path], np.ndarray], cache: Path, voxel_size: float,
+                       config: HeadTrainingConfig) -> tuple[np.ndarray, np.ndarray]:
     key = json.dumps([str(path.resolve()), voxel_size, config.radius_factors, config.max_nn, config.viewpoint, config.seed])
     cached = cache / f"{path.stem}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz"
     if cached.is_file():
         with np.load(cached) as data:
             return data["points"], data["histograms"].astype(np.float32)
-    points, histograms = fragment_histograms(_load_points(path), voxel_size, config)
+    points, histograms = fragment_histograms(load(path), voxel_size, config)
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(cached, points=points, histograms=histograms.astype(np.float16))
     return points, histograms
 
 
-def build_pairs(records: list[PairRecord], cache: Path, voxel_size: float, config: HeadTrainingConfig,
-                progress: bool = True) -> list[HeadPair]:
-    """The :class:`HeadPair` of each record with at least 64 positives (others are skipped)."""
+def build_pairs(records: list[PairRecord], load: Callable[[Path], np.ndarray], cache: Path, voxel_size: float,
+                config: HeadTrainingConfig, progress: bool = True) -> list[HeadPair]:
+    """The :class:`HeadPair` of each record with at least 64 positives (others are skipped); ``load``
+    reads a record's clouds (``load_npz_points``, ``load_scan_points``), as :class:`PairDataset` does."""
     pairs = []
     for record in tqdm(records, desc="describing fragments", unit="pair", disable=not progress):
-        points0, histograms0 = _cached_histograms(record.source0, cache, voxel_size, config)
-        points1, histograms1 = _cached_histograms(record.source1, cache, voxel_size, config)
+        points0, histograms0 = _cached_histograms(record.source0, load, cache, voxel_size, config)
+        points1, histograms1 = _cached_histograms(record.source1, load, cache, voxel_size, config)
         distance, nearest = cKDTree(points1).query(transform_points(points0, record.T_1_0), k=1,
                                                    distance_upper_bound=POSITIVE_RADIUS_VOXELS * voxel_size)
         found = np.flatnonzero(np.isfinite(distance))
@@ -273,9 +273,11 @@ def main(args: argparse.Namespace) -> int:
         if args.fpfh_weight is not None and not 0.0 < args.fpfh_weight < 1.0:
             raise ValueError(f"--fpfh-weight must be in (0, 1), got {args.fpfh_weight}")
         voxel_size = model.config.voxel_size
-        records = (kitti_records(args.root, min_distance=args.min_distance) if args.dataset == "kitti"
-                   else threedmatch_records(args.root))
-        pairs = build_pairs(records, args.cache or args.out / "fpfh_cache", voxel_size, config, not args.no_progress)
+        if args.dataset == "kitti":
+            records, load = kitti_records(args.root, min_distance=args.min_distance), load_scan_points
+        else:
+            records, load = threedmatch_records(args.root), load_npz_points
+        pairs = build_pairs(records, load, args.cache or args.out / "fpfh_cache", voxel_size, config, not args.no_progress)
         head, rows = train_head(pairs, voxel_size, config, not args.no_progress)
     except (InputError, ValueError) as error:
         print(f"dbenet train-head: {error}", file=sys.stderr)

@@ -207,3 +207,14 @@ def test_train_head_reads_kitti_scans_and_describes_them_from_the_sensor(tmp_pat
     training = json.loads((out / "model.json").read_text())["provenance"]["fpfh_head"]["training"]
     assert training["viewpoint"] == "origin"
     capsys.readouterr()
+
+
+def test_train_head_refuses_a_damaged_fragment_with_its_name(tmp_path, capsys):
+    root = tmp_path / "root"
+    root.mkdir()
+    (root / "a.npz").write_bytes(b"not an npz archive")
+    np.savez(root / "b.npz", pcd=room_interior(count=500))
+    (root / "room-0.30.txt").write_text("a.npz b.npz 0.5\n")
+    assert cli_main(["train-head", "--root", str(root), "--out", str(tmp_path / "run"), "--steps", "5", "--no-progress"]) == 2
+    error = capsys.readouterr().err
+    assert "cannot read fragment" in error and "a.npz" in error

@@ -156,6 +156,10 @@ class GateConfig:
     rejects anything when it is below the inlier distance the RMSE is measured at (RANSAC or ICP
     distance): residuals of a wrong alignment spread evenly over that ball give an RMSE of about
     0.77 of the distance, a correct one about half (docs/PRESETS.md).
+    ``max_ambiguity``, when finite, runs a second RANSAC for the strongest pose that differs from
+    the estimate (:func:`dbenet_core.ransac.second_mode_inliers`) and rejects the estimate when that
+    pose has more than this fraction of its inliers: a corridor or a row of identical shelves
+    aligns in two places, and picking one of them is a guess (docs/PRESETS.md).
     ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
     motion (sequential mode); without a prior (a pair) they do not apply.
     """
@@ -163,6 +167,11 @@ class GateConfig:
     min_inliers: int = 30
     min_fitness: float = 0.05
     max_inlier_rmse_factor: float = 1.0
+    max_ambiguity: float = math.inf
+
+    def __post_init__(self) -> None:
+        if not self.max_ambiguity > 0.0:
+            raise ConfigError(f"gates.max_ambiguity must be positive (math.inf: not measured), got {self.max_ambiguity!r}")
     max_translation: float = math.inf
     max_rotation_deg: float = math.inf
 

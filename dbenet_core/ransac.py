@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from dbenet_core.config import RegistrationConfig
-from dbenet_core.estimation import inlier_mask
+from dbenet_core.estimation import inlier_mask, residuals
 from dbenet_core.geometry import make_transform
 
 RANSAC_FIRST_BATCH = 256
@@ -29,6 +29,9 @@ RANSAC_FIRST_BATCH = 256
 RANSAC_MAX_BATCH = 16384
 SCORE_ELEMENTS = 1 << 21
 """Hypothesis x correspondence residuals scored at once (8 MiB of float32)."""
+SECOND_MODE_SEPARATION = 3.0
+"""x the inlier distance: how far the best pose must miss a correspondence for
+:func:`second_mode_inliers` to count it toward a different pose."""
 
 
 @dataclass
@@ -66,22 +69,57 @@ def ransac(source_points: np.ndarray, target_points: np.ndarray, config: Registr
     ``confidence``, at ``max_iterations`` samples, or when ``time_budget_s`` is spent.
     """
     options = config.ransac
+    source, target = _as_tensors(source_points, target_points, options.ransac_n)
+    best, _, iterations, needed = _search(source, target, config, options.max_iterations)
+    return RansacEstimate(best, inlier_mask(source_points, target_points, best, config.ransac_distance), iterations,
+                          iterations >= needed)
+
+
+def second_mode_inliers(source_points: np.ndarray, target_points: np.ndarray, best: np.ndarray,
+                        config: RegistrationConfig, iterations: int) -> int:
+    """Inliers of the strongest pose that differs from ``best`` (4 x 4 ``T_target_source``): RANSAC
+    with the same settings and at most ``iterations`` samples over the correspondences ``[N, 3]``
+    that ``best`` misses by more than :data:`SECOND_MODE_SEPARATION` x the inlier distance, so
+    every hypothesis it scores moves its sampled points at least twice that distance away from
+    ``best``. A repeated structure (a corridor, a row of pillars) shows as a second mode almost as
+    strong as the first; a unique alignment leaves only chance agreements. 0 when fewer than
+    ``ransac_n`` correspondences remain."""
     distance = config.ransac_distance
+    remote = residuals(source_points, target_points, best) > SECOND_MODE_SEPARATION * distance
+    if remote.sum() < config.ransac.ransac_n:
+        return 0
+    source, target = _as_tensors(source_points[remote], target_points[remote], config.ransac.ransac_n)
+    _, score, _, _ = _search(source, target, config, max(1, iterations))
+    return max(score[0], 0)
+
+
+def _as_tensors(source_points: np.ndarray, target_points: np.ndarray, ransac_n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The matched points as float64 tensors, or ``ValueError`` when they are not two ``[N, 3]``
+    arrays with ``N >= ransac_n``."""
     source = torch.from_numpy(np.ascontiguousarray(source_points, dtype=np.float64))
     target = torch.from_numpy(np.ascontiguousarray(target_points, dtype=np.float64))
-    if len(source) < options.ransac_n or target.shape != source.shape:
+    if len(source) < ransac_n or target.shape != source.shape:
         raise ValueError(
-            f"RANSAC needs two [N, 3] arrays with N >= ransac_n = {options.ransac_n}, "
+            f"RANSAC needs two [N, 3] arrays with N >= ransac_n = {ransac_n}, "
             f"got {tuple(source.shape)} and {tuple(target.shape)}"
         )
+    return source, target
+
+
+def _search(source: torch.Tensor, target: torch.Tensor, config: RegistrationConfig, max_iterations: int
+            ) -> tuple[np.ndarray, tuple[int, float], int, float]:
+    """The batched hypothesise-and-score loop of :func:`ransac`, up to ``max_iterations`` samples:
+    best transform, its score ``(inliers, -RMSE)``, samples drawn and samples the confidence needs."""
+    options = config.ransac
+    distance = config.ransac_distance
     source32, target32 = source.float(), target.float()
     generator = torch.Generator().manual_seed(options.seed)
     deadline = time.perf_counter() + options.time_budget_s
     best, best_score, iterations, needed = np.eye(4), (-1, 0.0), 0, math.inf
     batch = RANSAC_FIRST_BATCH
     with torch.no_grad():
-        while iterations < options.max_iterations:
-            count = min(batch, options.max_iterations - iterations)
+        while iterations < max_iterations:
+            count = min(batch, max_iterations - iterations)
             iterations += count
             batch = min(2 * batch, RANSAC_MAX_BATCH)
             samples = distinct_samples(len(source), options.ransac_n, count, generator)
@@ -94,7 +132,7 @@ def ransac(source_points: np.ndarray, target_points: np.ndarray, config: Registr
             needed = required_iterations(max(best_score[0], 0) / len(source), options.ransac_n, options.confidence)
             if iterations >= needed or time.perf_counter() >= deadline:
                 break
-    return RansacEstimate(best, inlier_mask(source_points, target_points, best, distance), iterations, iterations >= needed)
+    return best, best_score, iterations, needed
 
 
 def distinct_samples(num_items: int, sample_size: int, count: int, generator: torch.Generator) -> torch.Tensor:

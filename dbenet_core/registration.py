@@ -16,6 +16,7 @@ pitch, yaw) applied in the target frame to the estimate, as ROS pose covariances
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,7 +38,7 @@ from dbenet_core.estimation import (
 from dbenet_core.features import describe
 from dbenet_core.geometry import adjoint, crop_range, estimate_viewpoint, make_transform, random_sample_indices
 from dbenet_core.matching import correspondences
-from dbenet_core.ransac import ransac
+from dbenet_core.ransac import ransac, second_mode_inliers
 
 
 class RegistrationError(InputError):
@@ -79,6 +80,7 @@ class RegistrationResult:
     timings: dict[str, float]
     ransac_iterations: int = 0
     ransac_converged: bool = False
+    ambiguity: float = 0.0
 
     @property
     def num_correspondences(self) -> int:
@@ -103,6 +105,7 @@ class RegistrationResult:
             "timings": dict(self.timings),
             "ransac_iterations": self.ransac_iterations,
             "ransac_converged": self.ransac_converged,
+            "ambiguity": self.ambiguity,
         }
 
 
@@ -253,7 +256,13 @@ def register_features(
     timings["refine"] = time.perf_counter() - stage
 
     num_inliers = int(mask.sum())
-    reason = check_gates(num_inliers, fitness, rmse, transformation, prior, config)
+    ambiguity = 0.0
+    if math.isfinite(config.gates.max_ambiguity):
+        stage = time.perf_counter()
+        second = second_mode_inliers(source_matched, target_matched, local, config, estimate.iterations)
+        ambiguity = second / max(num_inliers, 1)
+        timings["second_mode"] = time.perf_counter() - stage
+    reason = check_gates(num_inliers, fitness, rmse, transformation, prior, config, ambiguity)
     timings["total"] = time.perf_counter() - started
     return RegistrationResult(
         transformation=transformation,
@@ -270,5 +279,6 @@ def register_features(
         timings=timings,
         ransac_iterations=estimate.iterations,
         ransac_converged=estimate.converged,
+        ambiguity=ambiguity,
     )
 

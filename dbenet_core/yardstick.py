@@ -86,6 +86,7 @@ class Trial:
     rotation_error_deg: float
     translation_error_m: float
     seconds: float
+    ambiguity: float = 0.0
 
 
 def kinect_fragments(folder: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -211,7 +212,8 @@ def run_trials(pairs: list[RealPair], descriptors: dict[str, dict[str, Registrat
                     pair.group, pair.name, pose, label, bool(result.accepted),
                     rotation_error < max_rotation and translation_error < max_translation,
                     rotation_error < PRECISE_LIMITS[0] and translation_error < PRECISE_LIMITS[1],
-                    inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[setting]), rotation_error, translation_error, seconds))
+                    inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[setting]), rotation_error, translation_error, seconds,
+                    result.ambiguity))
                 bar.update()
     bar.close()
     return trials

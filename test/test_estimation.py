@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.config import GateConfig, RefineConfig, RegistrationConfig
+from dbenet_core.config import ConfigError, GateConfig, RefineConfig, RegistrationConfig
 from dbenet_core.estimation import (
     UNKNOWN_VARIANCE,
     check_gates,
@@ -43,9 +43,12 @@ def test_degenerate_covariance_is_capped_and_stays_positive_definite():
 
 
 def test_gates_name_the_failing_gate():
-    config = fpfh_config(gates=GateConfig(min_inliers=10, min_fitness=0.2, max_translation=0.5, max_rotation_deg=10.0))
+    config = fpfh_config(gates=GateConfig(min_inliers=10, min_fitness=0.2, max_translation=0.5, max_rotation_deg=10.0,
+                                          max_ambiguity=0.7))
     step = make_transform(np.eye(3), [0.3, 0.0, 0.0])
     assert check_gates(50, 0.5, 0.01, step, None, config) is None
+    assert check_gates(50, 0.5, 0.01, step, None, config, ambiguity=0.7) is None
+    assert "max_ambiguity" in check_gates(50, 0.5, 0.01, step, None, config, ambiguity=0.75)
     assert "min_inliers" in check_gates(5, 0.5, 0.01, step, None, config)
     assert "min_fitness" in check_gates(50, 0.1, 0.01, step, None, config)
     assert "max_inlier_rmse" in check_gates(50, 0.5, 1.0, step, None, config)
@@ -56,6 +59,8 @@ def test_gates_name_the_failing_gate():
     assert check_gates(50, 0.5, 0.01, turn @ step @ step, None, config) is None, "no prior: no jump gates"
     assert "finite" in check_gates(50, np.nan, 0.01, step, None, config)
     assert "finite" in check_gates(50, 0.5, 0.01, np.full((4, 4), np.nan), None, config)
+    with pytest.raises(ConfigError, match="max_ambiguity"):
+        GateConfig(max_ambiguity=0.0)
 
 
 def test_icp_normals_use_the_configured_neighbour_count(terrain_features):

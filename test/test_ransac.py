@@ -10,7 +10,7 @@ import torch
 
 from dbenet_core.config import RansacConfig, RegistrationConfig
 from dbenet_core.geometry import transform_errors, transform_points
-from dbenet_core.ransac import distinct_samples, ransac, required_iterations, rigid_fit
+from dbenet_core.ransac import distinct_samples, ransac, required_iterations, rigid_fit, second_mode_inliers
 
 from terrain import fpfh_config, KNOWN_MOTION
 
@@ -106,3 +106,28 @@ def test_rigid_fit_recovers_rotations_without_reflections():
     assert np.allclose(rotations.numpy(), KNOWN_MOTION[:3, :3], atol=1e-9)
     assert np.allclose(translations.numpy(), KNOWN_MOTION[:3, 3], atol=1e-9)
     assert np.allclose(np.linalg.det(rotations.numpy()), 1.0)
+
+
+def test_second_mode_measures_a_repeated_structure_and_not_chance():
+    """Half the true matches of a 'corridor' land one period (4 m) further along it: the strongest
+    different pose then explains about as many correspondences as the right one; with only random
+    outliers beside the true matches it explains a handful."""
+    source, target, inliers = outlier_correspondences(600, 0.6, seed=3)
+    config = ransac_config(max_iterations=20_000)
+    unique = ransac(source, target, config)
+    assert transform_errors(unique.transformation, KNOWN_MOTION)[1] < 0.05
+    chance = second_mode_inliers(source, target, unique.transformation, config, unique.iterations)
+    assert chance < 0.1 * unique.inlier_mask.sum()
+
+    aliased = target.copy()
+    shifted = np.flatnonzero(inliers)[::2]
+    aliased[shifted] += np.array([4.0, 0.0, 0.0])
+    estimate = ransac(source, aliased, config)
+    second = second_mode_inliers(source, aliased, estimate.transformation, config, estimate.iterations)
+    assert second > 0.8 * estimate.inlier_mask.sum()
+    assert second <= estimate.inlier_mask.sum() + 5, "the first search found the stronger mode"
+
+
+def test_second_mode_needs_enough_remote_correspondences():
+    source, target, _ = outlier_correspondences(50, 1.0)
+    assert second_mode_inliers(source, target, KNOWN_MOTION, ransac_config(), 1000) == 0

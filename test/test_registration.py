@@ -146,3 +146,34 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
 def _rows_within(rows: np.ndarray, array: np.ndarray) -> bool:
     """Whether every row of ``rows`` is a row of ``array``."""
     return set(map(tuple, rows.tolist())) <= set(map(tuple, array.tolist()))
+
+
+def periodic_terrain(sample_seed: int, length: float = 10.0, period: float = 2.0, count: int = 20000) -> np.ndarray:
+    """A 'corridor': the bumps of a 2 x 4 m tile repeated every ``period`` metres along x, sampled at
+    ``count`` random points of a ``length`` x 4 m strip (metres, own frame)."""
+    layout = np.random.default_rng(5)
+    centres, widths, heights = layout.uniform(0, [period, 4], (8, 2)), layout.uniform(0.15, 0.35, 8), layout.uniform(0.2, 0.6, 8)
+    xy = np.random.default_rng(sample_seed).uniform(0, [length, 4], (count, 2))
+    offsets = xy[:, None, :] - centres[None]
+    offsets[..., 0] = (offsets[..., 0] + period / 2) % period - period / 2
+    z = (heights * np.exp(-(offsets**2).sum(axis=-1) / (2 * widths**2))).sum(axis=1)
+    return np.column_stack([xy, z]).astype(np.float32)
+
+
+def test_a_repeated_structure_is_refused_as_ambiguous_and_a_unique_one_is_not(terrain_features):
+    """A scan of 3 m of a corridor that repeats every 2 m fits the 10 m map in several places: with
+    ``max_ambiguity`` the estimate is refused with a reason naming the gate (whichever place RANSAC
+    picked); the unique terrain passes, its second pose explaining almost nothing."""
+    config = fpfh_config(gates=GateConfig(max_ambiguity=0.6))
+    target = periodic_terrain(sample_seed=1)
+    strip = periodic_terrain(sample_seed=3)
+    strip = strip[(strip[:, 0] > 3.5) & (strip[:, 0] < 6.5)]
+    source = transform_points(strip, invert_transform(KNOWN_MOTION)).astype(np.float32)
+    result = register(source, target, config)
+    assert result.ambiguity > 0.6 and not result.accepted
+    assert result.reason.startswith("gate max_ambiguity")
+    assert result.to_dict()["ambiguity"] == result.ambiguity
+    unique = register_features(*terrain_features, config)
+    assert unique.accepted and unique.ambiguity < 0.2
+    assert "second_mode" in unique.timings
+    assert register_features(*terrain_features, fpfh_config()).ambiguity == 0.0, "not measured by default"

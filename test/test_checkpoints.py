@@ -240,3 +240,22 @@ def test_non_checkpoints_are_refused(tmp_path):
         import_checkpoint(tmp_path / "list.pth", kind="fcgf")
     with pytest.raises(CheckpointError, match="unknown checkpoint kind"):
         import_checkpoint(garbage, kind="spconv")
+
+
+def test_a_narrower_network_travels_in_its_json_and_is_not_confused_with_the_default(tmp_path, cloud):
+    """``sfcn_width`` / ``kpfcn_width`` 0.5: a quarter of the parameters, saved and loaded with its
+    own configuration; its weights forced into the default (FCGF-wide) layout are refused."""
+    torch.manual_seed(0)
+    narrow = build_model(dataclasses.replace(config(), sfcn_width=0.5, kpfcn_width=0.5))
+    wide = build_model(config())
+    ratio = sum(p.numel() for p in narrow.parameters()) / sum(p.numel() for p in wide.parameters())
+    assert 0.2 < ratio < 0.3
+    weights, meta = save_checkpoint(narrow, tmp_path / "narrow")
+    loaded = load_model(weights)
+    assert loaded.config.sfcn_width == 0.5 and loaded.config.kpfcn_width == 0.5
+    assert torch.equal(descriptors(loaded, cloud), descriptors(narrow, cloud))
+    record = json.loads(meta.read_text())
+    record["config"].update(sfcn_width=1.0, kpfcn_width=1.0)
+    meta.write_text(json.dumps(record))
+    with pytest.raises(CheckpointError, match="mismatched shapes"):
+        load_model(weights)

@@ -44,6 +44,10 @@ class ModelConfig:
     point extent kp_extent * dl_l; ``neighbor_limits`` holds one neighbour limit per KPConv layer.
     BatchNorm momenta follow torch's convention (as MinkowskiEngine passes them through).
 
+    ``sfcn_width`` and ``kpfcn_width`` scale the channels of every SFCN and KPFCN layer (1.0, the
+    default: FCGF's ResUNetBN2C and the paper's KPFCN, the layout FCGF / IMFNet checkpoints have;
+    0.5: half as wide, about a quarter of the multiply-adds).
+
     ``fpfh_weight`` (w in [0, 1)) is the share of the hand-crafted branch in the descriptor the
     registration uses: ``[w * FPFH / |FPFH|, sqrt(1 - w^2) * network]`` (unit length, 65-d), with
     FPFH computed at the network's keypoints (:func:`dbenet_core.features.dbenet_features`). 0 is
@@ -71,6 +75,8 @@ class ModelConfig:
     kp_out_channels: int = 128
     attention_head_channels: int = 128
     feedforward_mult: int = 4
+    sfcn_width: float = 1.0
+    kpfcn_width: float = 1.0
     fpfh_weight: float = 0.0
     fpfh_head_radius_factors: list[float] = field(default_factory=list)
     fpfh_head_max_nn: list[int] = field(default_factory=list)
@@ -84,7 +90,7 @@ class ModelConfig:
             raise ModelConfigError(f"fpfh_weight must be in [0, 1), got {self.fpfh_weight!r}")
         if self.variant not in VARIANTS:
             raise ModelConfigError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
-        for name in ("voxel_size", "kp_first_subsampling_dl", "kp_conv_radius", "kp_extent"):
+        for name in ("voxel_size", "kp_first_subsampling_dl", "kp_conv_radius", "kp_extent", "sfcn_width", "kpfcn_width"):
             if not getattr(self, name) > 0:
                 raise ModelConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.conv1_kernel_size < 1 or self.conv1_kernel_size % 2 == 0:

@@ -17,7 +17,7 @@ from dbenet_core.model.config import ModelConfig, ModelConfigError
 from dbenet_core.model.fusion import AttentionFusion
 from dbenet_core.model.kpfcn import KPFCN, KPFCNInput
 from dbenet_core.model.fpfh_head import FpfhHead
-from dbenet_core.model.sfcn import CHANNELS, SFCN
+from dbenet_core.model.sfcn import SFCN
 from dbenet_core.sparse import SparseTensor, quantize
 
 FREEZE_STRATEGIES = {
@@ -113,7 +113,8 @@ class FCGF(SFCN):
     GROUP_PREFIXES = {"encoder": SFCN.ENCODER_PREFIXES, "decoder": SFCN.DECODER_PREFIXES}
 
     def __init__(self, config: ModelConfig) -> None:
-        super().__init__(config.in_channels, config.out_channels, config.conv1_kernel_size, config.bn_momentum)
+        super().__init__(config.in_channels, config.out_channels, config.conv1_kernel_size, config.bn_momentum,
+                         config.sfcn_width)
         self.config = config
         self.frozen_groups: tuple[str, ...] = ()
         self.fpfh_head = (FpfhHead(len(config.fpfh_head_radius_factors), config.fpfh_head_hidden, config.fpfh_head_channels)
@@ -196,9 +197,10 @@ class DBENet(FCGF):
             conv_radius=config.kp_conv_radius,
             kp_extent=config.kp_extent,
             bn_momentum=config.kp_bn_momentum,
+            width_scale=config.kpfcn_width,
         )
         self.attention_fusion = AttentionFusion(
-            CHANNELS[-1], config.kp_out_channels, config.attention_head_channels, config.feedforward_mult
+            self.bottleneck_channels, config.kp_out_channels, config.attention_head_channels, config.feedforward_mult
         )
 
     def fuse(self, s8: SparseTensor, batch: ModelInput) -> SparseTensor:

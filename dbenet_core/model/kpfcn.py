@@ -59,7 +59,8 @@ class KPFCN(nn.Module):
 
     Layer l works at dl_l = ``first_subsampling_dl`` * 2**l metres, KPConv radius
     ``conv_radius`` * dl_l, kernel extent ``kp_extent`` * dl_l. Input: one feature (1) per
-    layer-0 point; output: ``out_channels`` features per point of the last layer.
+    layer-0 point; output: ``out_channels`` features per point of the last layer. Every block is
+    ``width_scale`` times as wide as in :data:`ARCHITECTURE` (1.0: the paper's KPFCN).
     """
 
     def __init__(
@@ -70,10 +71,12 @@ class KPFCN(nn.Module):
         conv_radius: float = 2.5,
         kp_extent: float = 2.0,
         bn_momentum: float = 0.02,
+        width_scale: float = 1.0,
     ) -> None:
         super().__init__()
         blocks, layers, layer, width = [], [], 0, in_channels
-        for kind, channels in ARCHITECTURE:
+        for kind, base in ARCHITECTURE:
+            channels = max(1, round(base * width_scale))
             dl = first_subsampling_dl * 2**layer
             radius, extent = conv_radius * dl, kp_extent * dl
             if kind == "simple":

@@ -19,6 +19,12 @@ CHANNELS = (32, 64, 128, 256)
 TR_CHANNELS = (64, 64, 64, 128)
 
 
+def scaled_channels(width: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Encoder and decoder widths of an SFCN ``width`` times as wide as FCGF's (1.0: ResUNetBN2C's
+    :data:`CHANNELS` / :data:`TR_CHANNELS`, the layout FCGF and IMFNet checkpoints have)."""
+    return tuple(max(1, round(c * width)) for c in CHANNELS), tuple(max(1, round(c * width)) for c in TR_CHANNELS)
+
+
 def relu(x: SparseTensor) -> SparseTensor:
     """ReLU of a sparse tensor's features."""
     return x.replace(torch.relu(x.feats))
@@ -59,22 +65,25 @@ class SFCN(nn.Module):
         "final",
     )
 
-    def __init__(self, in_channels: int = 1, out_channels: int = 32, conv1_kernel_size: int = 5, bn_momentum: float = 0.05):
+    def __init__(self, in_channels: int = 1, out_channels: int = 32, conv1_kernel_size: int = 5, bn_momentum: float = 0.05,
+                 width: float = 1.0):
         super().__init__()
-        widths = (in_channels,) + CHANNELS
+        channels, tr_channels = scaled_channels(width)
+        self.bottleneck_channels = channels[-1]
+        widths = (in_channels,) + channels
         for i in range(1, 5):
             kernel, stride = (conv1_kernel_size, 1) if i == 1 else (3, 2)
             setattr(self, f"conv{i}", SparseConv3d(widths[i - 1], widths[i], kernel_size=kernel, stride=stride))
             setattr(self, f"norm{i}", SparseBatchNorm(widths[i], momentum=bn_momentum))
             setattr(self, f"block{i}", BasicBlock(widths[i], bn_momentum))
-        decoder_inputs = {4: CHANNELS[3], 3: CHANNELS[2] + TR_CHANNELS[3], 2: CHANNELS[1] + TR_CHANNELS[2]}
+        decoder_inputs = {4: channels[3], 3: channels[2] + tr_channels[3], 2: channels[1] + tr_channels[2]}
         for i in (4, 3, 2):
-            tr = TR_CHANNELS[i - 1]
+            tr = tr_channels[i - 1]
             setattr(self, f"conv{i}_tr", SparseConv3d(decoder_inputs[i], tr, kernel_size=3, stride=2, transposed=True))
             setattr(self, f"norm{i}_tr", SparseBatchNorm(tr, momentum=bn_momentum))
             setattr(self, f"block{i}_tr", BasicBlock(tr, bn_momentum))
-        self.conv1_tr = SparseConv3d(CHANNELS[0] + TR_CHANNELS[1], TR_CHANNELS[0], kernel_size=1)
-        self.final = SparseConv3d(TR_CHANNELS[0], out_channels, kernel_size=1, bias=True)
+        self.conv1_tr = SparseConv3d(channels[0] + tr_channels[1], tr_channels[0], kernel_size=1)
+        self.final = SparseConv3d(tr_channels[0], out_channels, kernel_size=1, bias=True)
 
     def _stage(self, name: str, x: SparseTensor, target: SparseTensor | None = None) -> SparseTensor:
         conv, norm, block = (getattr(self, f"{kind}{name}") for kind in ("conv", "norm", "block"))

@@ -26,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", choices=["indoor", "outdoor"], default="indoor",
                         help="network preset: indoor 0.025 m or outdoor 0.3 m voxels (default indoor)")
     parser.add_argument("--variant", choices=["dbenet", "fcgf"], default="dbenet")
+    parser.add_argument("--sfcn-width", type=float, default=1.0,
+                        help="channels of the SFCN layers x this (1: FCGF's; a new or imported network only)")
+    parser.add_argument("--kpfcn-width", type=float, default=1.0,
+                        help="channels of the KPFCN blocks x this (1: the paper's; a new or imported network only)")
     parser.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, metrics, curves)")
     parser.add_argument("--steps", type=int, required=True, help="total optimisation steps")
     parser.add_argument("--batch", type=int, default=2, help="pairs per step and process (default 2)")
@@ -75,7 +79,8 @@ def config_from_args(args: argparse.Namespace):
         device = f"cuda:{os.environ['LOCAL_RANK']}"
     return TrainConfig(
         dataset=args.dataset, root=args.root, out=args.out, steps=args.steps, preset=args.config,
-        variant=args.variant, batch=args.batch, optimizer=args.optimizer, lr=args.lr, momentum=args.momentum,
+        variant=args.variant, sfcn_width=args.sfcn_width, kpfcn_width=args.kpfcn_width, batch=args.batch,
+        optimizer=args.optimizer, lr=args.lr, momentum=args.momentum,
         weight_decay=args.weight_decay, gamma=args.gamma, init=args.init, init_kind=args.init_kind,
         freeze=args.freeze, from_scratch=args.from_scratch, kd_teacher=args.kd, kd_weight=args.kd_weight,
         checkpoint_every=args.checkpoint_every, resume=args.resume, val_root=args.val_root,

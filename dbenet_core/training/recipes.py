@@ -123,6 +123,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--val-pairs", type=int, default=8)
     parser.add_argument("--threads", type=int)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sfcn-width", type=float, default=1.0, help="channels of the SFCN layers x this")
+    parser.add_argument("--kpfcn-width", type=float, default=1.0, help="channels of the KPFCN blocks x this")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--ship", type=Path, help="folder for <preset>.safetensors + .json (fp16)")
     parser.add_argument("--stage1-minutes", type=float, help="wall-time cap of stage 1")
@@ -136,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     training = TrainConfig(dataset=DATASET_OF_PRESET[args.preset], root=args.root, out=args.out, steps=1,
                            preset=args.preset, batch=args.batch, lr=args.lr, crop_voxels=args.crop_voxels or None,
                            checkpoint_every=args.checkpoint_every, val_root=args.val_root, val_pairs=args.val_pairs,
-                           threads=args.threads, seed=args.seed, device=args.device)
+                           threads=args.threads, seed=args.seed, device=args.device, sfcn_width=args.sfcn_width,
+                           kpfcn_width=args.kpfcn_width)
     recipe = RecipeConfig(training=training, out=args.out, stage1_steps=args.stage1_steps,
                           stage2_steps=args.stage2_steps, ship=args.ship, stage1_minutes=args.stage1_minutes,
                           stage2_minutes=args.stage2_minutes)

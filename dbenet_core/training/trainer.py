@@ -71,6 +71,8 @@ class TrainConfig:
     trained model's FPFH weight (None keeps the initial model's, 0 for a new or imported network).
     ``fused_loss`` trains and validates on the fused descriptor at that weight instead of the
     network's alone (measured worse on the real-data yardstick so far: docs/MODELS.md).
+    ``sfcn_width`` / ``kpfcn_width`` scale the channels of a new (or imported) network
+    (:class:`ModelConfig`); a checkpoint of ours keeps its own.
     """
 
     dataset: DatasetKind
@@ -79,6 +81,8 @@ class TrainConfig:
     steps: int
     preset: PresetName = "indoor"
     variant: Literal["dbenet", "fcgf"] = "dbenet"
+    sfcn_width: float = 1.0
+    kpfcn_width: float = 1.0
     batch: int = 2
     optimizer: Literal["sgd", "adam"] = "sgd"
     lr: float = 0.1
@@ -172,9 +176,11 @@ def _start_process_group(device: str) -> ProcessInfo:
     return ProcessInfo(dist.get_rank(), dist.get_world_size())
 
 
-def model_config_for(preset: PresetName, variant: str) -> ModelConfig:
-    """The network configuration of a preset: indoor 0.025 m or outdoor 0.3 m voxels."""
-    return ModelConfig.indoor(variant=variant) if preset == "indoor" else ModelConfig.outdoor(variant=variant)
+def model_config_for(config: TrainConfig) -> ModelConfig:
+    """The network configuration of a run: its preset's (indoor 0.025 m or outdoor 0.3 m voxels),
+    variant and widths."""
+    base = ModelConfig.indoor(variant=config.variant) if config.preset == "indoor" else ModelConfig.outdoor(variant=config.variant)
+    return dataclasses.replace(base, sfcn_width=config.sfcn_width, kpfcn_width=config.kpfcn_width)
 
 
 def build_datasets(config: TrainConfig, voxel_size: float) -> tuple[PairDataset, PairDataset | None]:
@@ -196,7 +202,7 @@ def build_datasets(config: TrainConfig, voxel_size: float) -> tuple[PairDataset,
 
 def build_training_model(config: TrainConfig) -> tuple[torch.nn.Module, dict | None]:
     """The network to train: random init, or ``init`` transferred (imfnet / fcgf import, or own), then frozen."""
-    model_config = model_config_for(config.preset, config.variant)
+    model_config = model_config_for(config)
     report = None
     if config.init is None:
         model = build_model(model_config)

@@ -159,7 +159,8 @@ class GateConfig:
     ``max_ambiguity``, when finite, runs a second RANSAC for the strongest pose that differs from
     the estimate (:func:`dbenet_core.ransac.second_mode_inliers`) and rejects the estimate when that
     pose has more than this fraction of its inliers: a corridor or a row of identical shelves
-    aligns in two places, and picking one of them is a guess (docs/PRESETS.md).
+    aligns in two places, and picking one of them is a guess. 0.5 (a second pose with half the
+    support) was set before measuring; ``math.inf`` skips the second search (docs/PRESETS.md).
     ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
     motion (sequential mode); without a prior (a pair) they do not apply.
     """
@@ -167,7 +168,7 @@ class GateConfig:
     min_inliers: int = 30
     min_fitness: float = 0.05
     max_inlier_rmse_factor: float = 1.0
-    max_ambiguity: float = math.inf
+    max_ambiguity: float = 0.5
 
     def __post_init__(self) -> None:
         if not self.max_ambiguity > 0.0:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -161,10 +162,12 @@ def periodic_terrain(sample_seed: int, length: float = 10.0, period: float = 2.0
 
 
 def test_a_repeated_structure_is_refused_as_ambiguous_and_a_unique_one_is_not(terrain_features):
-    """A scan of 3 m of a corridor that repeats every 2 m fits the 10 m map in several places: with
-    ``max_ambiguity`` the estimate is refused with a reason naming the gate (whichever place RANSAC
-    picked); the unique terrain passes, its second pose explaining almost nothing."""
-    config = fpfh_config(gates=GateConfig(max_ambiguity=0.6))
+    """A scan of 3 m of a corridor that repeats every 2 m fits the 10 m map in several places: under
+    the default ``max_ambiguity`` (0.5) the estimate is refused with a reason naming the gate
+    (whichever place RANSAC picked); the unique terrain passes, its second pose explaining almost
+    nothing."""
+    config = fpfh_config()
+    assert config.gates.max_ambiguity == 0.5, "on by default"
     target = periodic_terrain(sample_seed=1)
     strip = periodic_terrain(sample_seed=3)
     strip = strip[(strip[:, 0] > 3.5) & (strip[:, 0] < 6.5)]
@@ -176,4 +179,5 @@ def test_a_repeated_structure_is_refused_as_ambiguous_and_a_unique_one_is_not(te
     unique = register_features(*terrain_features, config)
     assert unique.accepted and unique.ambiguity < 0.2
     assert "second_mode" in unique.timings
-    assert register_features(*terrain_features, fpfh_config()).ambiguity == 0.0, "not measured by default"
+    unmeasured = fpfh_config(gates=GateConfig(max_ambiguity=math.inf))
+    assert register_features(*terrain_features, unmeasured).ambiguity == 0.0, "inf: not measured"

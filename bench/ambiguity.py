@@ -1,0 +1,77 @@
+"""What the ambiguity gate (``gates.max_ambiguity``) keeps and refuses, on the yardstick's pairs.
+
+    .venv/bin/python bench/ambiguity.py [--groups hilti kitti] [--poses 10] [--thresholds 0.5 0.6 0.7]
+        [--indoor-model M] [--outdoor-model M] [--descriptors dbenet fpfh] [--hilti-frames 0 20]
+
+Registers every pair of the groups at its recorded pose and ``--poses`` random ones
+(``yardstick.run_trials``) with the ambiguity measured but not applied, then prints per group and
+descriptor the correct / wrong acceptances of the re-posed trials with no ambiguity gate and at
+each threshold, and the largest ambiguity of a correct acceptance. ``--hilti-frames 0 20`` takes
+the Hilti training split instead of the yardstick's keyframes 20-29 (docs/PRESETS.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dbenet_core import yardstick  # noqa: E402
+from dbenet_core.features import set_torch_threads  # noqa: E402
+
+MEASURED_ONLY = 1e9
+"""A finite ``max_ambiguity`` that no estimate reaches: the second search runs, the gate never refuses."""
+
+
+def sweep_table(trials: list[yardstick.Trial], thresholds: list[float]) -> str:
+    """Markdown: per group and descriptor, re-posed successes and 'right / wrong' acceptances."""
+    header = " | ".join(f"<= {t}" for t in thresholds)
+    lines = [f"| group | descriptor | success | no gate | {header} | max ambiguity of a right acceptance |",
+             "|---|---|---|---|" + "---|" * len(thresholds) + "---|"]
+    for group in dict.fromkeys(t.group for t in trials):
+        for label in dict.fromkeys(t.descriptor for t in trials):
+            moved = [t for t in trials if t.group == group and t.descriptor == label and t.pose > 0]
+            if not moved:
+                continue
+            ambiguity = np.array([t.ambiguity for t in moved])
+            accepted = np.array([t.accepted for t in moved])
+            right = np.array([t.success for t in moved])
+            cells = [f"{np.sum(keep & right)} / {np.sum(keep & ~right)}"
+                     for keep in [accepted] + [accepted & (ambiguity <= t) for t in thresholds]]
+            worst = f"{ambiguity[accepted & right].max():.3f}" if np.any(accepted & right) else "-"
+            lines.append(f"| {group} | {label} | {right.sum()} of {len(moved)} | " + " | ".join(cells) + f" | {worst} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    parser.add_argument("--groups", nargs="+", choices=sorted(yardstick.REAL_GROUPS), default=["hilti", "kitti"])
+    parser.add_argument("--poses", type=int, default=10)
+    parser.add_argument("--thresholds", type=float, nargs="+", default=[0.5, 0.6, 0.7])
+    parser.add_argument("--indoor-model")
+    parser.add_argument("--outdoor-model")
+    parser.add_argument("--descriptors", nargs="+", choices=("dbenet", "network", "fpfh"), default=["dbenet", "fpfh"])
+    parser.add_argument("--hilti-frames", type=int, nargs=2, metavar=("FIRST", "STOP"),
+                        default=[yardstick.HILTI_TEST_FRAMES.start, yardstick.HILTI_TEST_FRAMES.stop])
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    set_torch_threads(args.threads)
+    configs = yardstick.descriptor_configs({"indoor": args.indoor_model, "outdoor": args.outdoor_model}, args.threads)
+    configs = {label: {setting: config.replace(gates=dataclasses.replace(config.gates, max_ambiguity=MEASURED_ONLY))
+                       for setting, config in configs[label].items()} for label in args.descriptors}
+    pairs = yardstick.load_pairs(args.shared_data, tuple(args.groups), hilti_frames=range(*args.hilti_frames))
+    trials = yardstick.run_trials(pairs, configs, args.poses)
+    print(f"correct / wrong acceptances of the re-posed trials ({args.poses} poses a pair), "
+          f"Hilti keyframes {args.hilti_frames[0]}-{args.hilti_frames[1] - 1}")
+    print(sweep_table(trials, args.thresholds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -2,8 +2,8 @@
 ceilings on the rotation / translation error, with each pair's preset and RANSAC only (no ICP).
 
 Two things are under test: the network alone (FPFH weight 0: ``LIMITS``, ``HILTI_MEAN_INLIER_RATIO_FLOOR``)
-and the descriptor as registration uses it (the model's own FPFH weight, indoor 0.95 with its learned
-FPFH head, outdoor 0.9 with FPFH: ``FUSED_LIMITS``).
+and the descriptor as registration uses it (the model's own FPFH weight and learned FPFH head, indoor
+0.95, outdoor 0.9: ``FUSED_LIMITS``).
 
 The limits below were measured with ``scripts/measure_shipped_weights.py --fused [--untrained]``
 (2026-12-17 on 2 CPU cores, seed 0). Network-alone limits are set with a margin of 2-3x; the fused
@@ -12,7 +12,8 @@ carries an untrained network's fusion through every pair (a ceiling on the pose 
 them apart; the inlier ratio can). Indoor: indoor.safetensors sha256 45fdc35e9580a088... of commit
 9e6668e (FPFH weight 0); since 2026-12-18 72add91833307b37..., the same network with a learned FPFH
 head at weight 0.95 (docs/MODELS.md, "The indoor model"). Outdoor: 269e0fcf3dd7faee..., the fine-tuned model of 2026-12-17 (step 2300)
-(docs/MODELS.md), FPFH weight 0.9 since commit ad8170e. When the weights change, run that
+(docs/MODELS.md), FPFH weight 0.9 since commit ad8170e; since 2026-12-18 738f8cff93f3b34b..., the
+same network with a learned FPFH head trained on synthetic LiDAR only, at 0.9. When the weights change, run that
 script, put the new figures here with the date and the commit, and say them in the commit message.
 The figures each pair measured (IR, RE deg, TE m; untrained = a random-init network of the same
 configuration, ``--untrained``); keypoints are voxel centroids since the same commit (the indoor
@@ -27,17 +28,18 @@ moved by under 1 %):
     hilti_25_to_24        0.1595  1.02  0.228      0.0447  15.2   2.39
     hilti_29_to_28        0.0886  20.0  1.55       0.0305  20.0   1.55
 
-    fused (indoor 0.95 with its head, outdoor 0.9)
+    fused (indoor 0.95 with its head, outdoor 0.9 with its head)
                           shipped                  untrained (network and head)
     geotransformer_demo   0.2274  2.64  0.051      0.1792  2.66   0.065
     redkitchen_5_to_0     0.3347  2.83  0.033      0.2473  1.26   0.040
-    kitti_1_to_0          0.5967  0.314 0.072      0.3542  0.281  0.034
-    hilti_21_to_20        0.5342  1.27  0.065      0.3181  0.467  0.098
-    hilti_25_to_24        0.3004  1.10  0.144      0.1653  0.538  0.070
-    hilti_29_to_28        0.2934  0.801 0.152      0.1750  1.43   0.076
+    kitti_1_to_0          0.7466  0.185 0.048      0.6040  0.132  0.092
+    hilti_21_to_20        0.7597  0.667 0.094      0.5596  0.290  0.106
+    hilti_25_to_24        0.5205  0.764 0.093      0.2987  1.58   0.072
+    hilti_29_to_28        0.5527  0.997 0.072      0.3308  0.750  0.200
 
-(the untrained outdoor figures moved when the indoor model gained a head: the untrained networks
-are drawn from one seeded stream, indoor first.)
+(the untrained networks are drawn from one seeded stream, indoor first. Before the outdoor head,
+fused with plain FPFH: shipped 0.5967 / 0.5342 / 0.3004 / 0.2934, untrained 0.3542 / 0.3181 /
+0.1653 / 0.1750 on KITTI and the three Hilti pairs.)
 
 RANSAC seeds 1-4 gave 0.75-3.9 deg / 2-5 cm (geotransformer), 1.3-10.5 deg / 5-46 cm (redkitchen:
 seeds 1 and 2 fail) and 0.09-0.31 deg / 3-13 cm (KITTI) with the network alone; the test uses the
@@ -45,9 +47,10 @@ presets' seed 0.
 
 Untrained weights fail every non-xfail limit test (network alone: IR 0.0132 / 0.0180 / 0.1279 / 0.0565
 / 0.0447 / Hilti mean 0.044 under floors 0.025 / 0.029 / 0.26 / 0.15 / 0.08 / 0.09; fused: 0.179 / 0.247 /
-0.354 / 0.318 / 0.165 / 0.175 under 0.20 / 0.285 / 0.46 / 0.41 / 0.23 / 0.24). The indoor fused floors
-sit at the geometric mean of trained and untrained: the head's margin over its untrained start is
-smaller at the recorded pose (the untrained head on multi-radius FPFH is already good there). Run another checkpoint under these tests the same way:
+0.604 / 0.560 / 0.299 / 0.331 under 0.20 / 0.285 / 0.67 / 0.65 / 0.39 / 0.42). The fused floors of
+the models with a head sit at the geometric mean of trained and untrained: the head's margin over
+its untrained start is smaller at the recorded pose (an untrained head on multi-radius FPFH is
+already good there). Run another checkpoint under these tests the same way:
 ``DBENET_TEST_MODEL_INDOOR=path.safetensors DBENET_TEST_MODEL_OUTDOOR=path.safetensors pytest test/test_shipped_weights.py``.
 """
 
@@ -66,16 +69,16 @@ LIMITS = {
     "hilti_21_to_20": (0.15, 2.3, 0.25),
     "hilti_25_to_24": (0.08, 2.1, 0.46),
 }
-# The descriptor as registration uses it (indoor: the network fused with its learned FPFH head at 0.95;
-# outdoor: fused with FPFH at 0.9): pair ->
+# The descriptor as registration uses it (the network fused with its learned FPFH head, indoor at 0.95,
+# outdoor at 0.9): pair ->
 # (inlier ratio floor, rotation ceiling deg, translation ceiling m); it registers all three Hilti pairs.
 FUSED_LIMITS = {
     "geotransformer_demo": (0.20, 6.0, 0.15),
     "redkitchen_5_to_0": (0.285, 6.0, 0.15),
-    "kitti_1_to_0": (0.46, 0.8, 0.15),
-    "hilti_21_to_20": (0.41, 2.6, 0.15),
-    "hilti_25_to_24": (0.23, 2.2, 0.3),
-    "hilti_29_to_28": (0.24, 1.6, 0.31),
+    "kitti_1_to_0": (0.67, 0.8, 0.15),
+    "hilti_21_to_20": (0.65, 2.6, 0.15),
+    "hilti_25_to_24": (0.39, 2.2, 0.3),
+    "hilti_29_to_28": (0.42, 1.6, 0.31),
 }
 # The shipped outdoor network alone registers two of the three Hilti pairs without ICP (FPFH with the
 # same settings reaches 0.74-0.91 deg / 11-14 cm on all three); its inlier ratio on them is well above

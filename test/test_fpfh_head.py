@@ -138,9 +138,15 @@ def test_head_training_beats_its_untrained_start_on_held_out_pairs(tiny_rooms, t
 
     config = HeadTrainingConfig(radius_factors=[5.0, 10.0], max_nn=[100, 100], hidden=32, channels=16, steps=150,
                                 correspondences=128, val_fraction=0.25, val_every=50)
-    pairs = build_pairs(threedmatch_records(tiny_rooms), load_npz_points, tmp_path / "cache", 0.05, config,
-                        progress=False)
+    records = threedmatch_records(tiny_rooms)
+    pairs = build_pairs(records, load_npz_points, tmp_path / "cache", 0.05, config, progress=False)
     assert len(pairs) >= 4
+    fragments = {record.source0 for record in records} | {record.source1 for record in records}
+    arrays = {id(array) for pair in pairs for array in (pair.histograms0, pair.histograms1)}
+    assert len(arrays) <= len(fragments) < 2 * len(pairs), "a fragment's rows are held once, whatever its pairs"
+    assert pairs[0].histograms0.dtype == np.float16
+    again = build_pairs(records, load_npz_points, tmp_path / "cache", 0.05, config, progress=False)
+    assert np.array_equal(again[0].histograms0, pairs[0].histograms0), "cached rows equal the computed ones"
     head, rows = train_head(pairs, 0.05, config, progress=False)
     assert [row["step"] for row in rows] == [50, 100, 150]
     assert rows[-1]["val_loss"] < rows[0]["val_loss"]

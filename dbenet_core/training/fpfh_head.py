@@ -43,7 +43,7 @@ from dbenet_core.datasets.training_pairs import (PairRecord, TrainingDataError, 
 from dbenet_core.geometry import estimate_viewpoint, transform_points, voxel_downsample
 from dbenet_core.matching import nearest_neighbour_pairs
 from dbenet_core.model.config import check_fpfh_head
-from dbenet_core.model.fpfh_head import FpfhHead, multiscale_fpfh
+from dbenet_core.model.fpfh_head import FpfhHead, describe_histograms, multiscale_fpfh
 
 POSITIVE_RADIUS_VOXELS = 1.5
 INLIER_RADIUS_VOXELS = 4.0
@@ -80,7 +80,8 @@ class HeadTrainingConfig:
 
 @dataclass
 class HeadPair:
-    """Keypoints and FPFH rows of two fragments, and the indices of their positive keypoint pairs."""
+    """Keypoints and FPFH rows (float16, as cached; the arrays of a fragment are shared by all its
+    pairs) of two fragments, and the indices of their positive keypoint pairs."""
 
     name: str
     points1: np.ndarray
@@ -99,25 +100,36 @@ def fragment_histograms(points: np.ndarray, voxel_size: float, config: HeadTrain
 
 def _cached_histograms(path: Path, load: Callable[[Path], np.ndarray], cache: Path, voxel_size: float,
                        config: HeadTrainingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints and float16 FPFH rows of the fragment at ``path``, from the cache or computed and
+    cached (float16 either way, so a run computes what a cached re-run reads)."""
     key = json.dumps([str(path.resolve()), voxel_size, config.radius_factors, config.max_nn, config.viewpoint, config.seed])
     cached = cache / f"{path.stem}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.npz"
     if cached.is_file():
         with np.load(cached) as data:
-            return data["points"], data["histograms"].astype(np.float32)
+            return data["points"], data["histograms"]
     points, histograms = fragment_histograms(load(path), voxel_size, config)
+    histograms = histograms.astype(np.float16)
     cache.mkdir(parents=True, exist_ok=True)
-    np.savez(cached, points=points, histograms=histograms.astype(np.float16))
+    np.savez(cached, points=points, histograms=histograms)
     return points, histograms
 
 
 def build_pairs(records: list[PairRecord], load: Callable[[Path], np.ndarray], cache: Path, voxel_size: float,
                 config: HeadTrainingConfig, progress: bool = True) -> list[HeadPair]:
     """The :class:`HeadPair` of each record with at least 64 positives (others are skipped); ``load``
-    reads a record's clouds (``load_npz_points``, ``load_scan_points``), as :class:`PairDataset` does."""
+    reads a record's clouds (``load_npz_points``, ``load_scan_points``), as :class:`PairDataset` does.
+    Each fragment is described (or read from ``cache``) once and its arrays shared by its pairs."""
+    fragments: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
+
+    def described(path: Path) -> tuple[np.ndarray, np.ndarray]:
+        if path not in fragments:
+            fragments[path] = _cached_histograms(path, load, cache, voxel_size, config)
+        return fragments[path]
+
     pairs = []
     for record in tqdm(records, desc="describing fragments", unit="pair", disable=not progress):
-        points0, histograms0 = _cached_histograms(record.source0, load, cache, voxel_size, config)
-        points1, histograms1 = _cached_histograms(record.source1, load, cache, voxel_size, config)
+        points0, histograms0 = described(record.source0)
+        points1, histograms1 = described(record.source1)
         distance, nearest = cKDTree(points1).query(transform_points(points0, record.T_1_0), k=1,
                                                    distance_upper_bound=POSITIVE_RADIUS_VOXELS * voxel_size)
         found = np.flatnonzero(np.isfinite(distance))
@@ -130,8 +142,8 @@ def info_nce(head: FpfhHead, pair: HeadPair, voxel_size: float, config: HeadTrai
              rng: np.random.Generator) -> torch.Tensor:
     """Symmetric InfoNCE over ``config.correspondences`` random positives of ``pair``."""
     chosen = pair.positives[rng.choice(len(pair.positives), min(config.correspondences, len(pair.positives)), replace=False)]
-    anchors = head(torch.as_tensor(pair.histograms0[chosen[:, 0]]))
-    partners = head(torch.as_tensor(pair.histograms1[chosen[:, 1]]))
+    anchors = head(torch.as_tensor(pair.histograms0[chosen[:, 0]], dtype=torch.float32))
+    partners = head(torch.as_tensor(pair.histograms1[chosen[:, 1]], dtype=torch.float32))
     logits = anchors @ partners.T / config.temperature
     partner_points = torch.as_tensor(pair.points1[chosen[:, 1]])
     near = torch.cdist(partner_points, partner_points) < config.false_negative_voxels * voxel_size
@@ -152,7 +164,7 @@ def nearest_inlier_ratio(descriptors0: np.ndarray, descriptors1: np.ndarray, pai
 
 def control_descriptors(histograms: np.ndarray) -> np.ndarray:
     """The untrained control: each radius's FPFH block unit-normalised, concatenated, unit rows."""
-    blocks = histograms.reshape(len(histograms), -1, 33)
+    blocks = histograms.astype(np.float32).reshape(len(histograms), -1, 33)
     blocks = blocks / np.maximum(np.linalg.norm(blocks, axis=2, keepdims=True), 1e-12)
     return (blocks.reshape(len(histograms), -1) / np.sqrt(blocks.shape[1])).astype(np.float32)
 
@@ -200,7 +212,7 @@ def _validate(head: FpfhHead, pairs: list[HeadPair], points0_in_1: list[np.ndarr
     head.eval()
     rng = np.random.default_rng(config.seed + 1)
     losses = [float(info_nce(head, pair, voxel_size, config, rng)) for pair in pairs]
-    ratios = [nearest_inlier_ratio(head(torch.as_tensor(p.histograms0)).numpy(), head(torch.as_tensor(p.histograms1)).numpy(),
+    ratios = [nearest_inlier_ratio(describe_histograms(head, p.histograms0), describe_histograms(head, p.histograms1),
                                    p, voxel_size, q) for p, q in zip(pairs, points0_in_1)]
     return {"val_loss": float(np.mean(losses)), "val_inlier_ratio": float(np.mean(ratios))}
 

@@ -161,6 +161,8 @@ class GateConfig:
     pose has more than this fraction of its inliers: a corridor or a row of identical shelves
     aligns in two places, and picking one of them is a guess. 0.5 (a second pose with half the
     support) was set before measuring; ``math.inf`` skips the second search (docs/PRESETS.md).
+    With a prior (sequential mode) it does not apply: the prior picks the mode, and the jump gates
+    bound how far from it an estimate may be.
     ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
     motion (sequential mode); without a prior (a pair) they do not apply.
     """

@@ -131,7 +131,8 @@ def check_gates(
 ) -> str | None:
     """The first acceptance gate the estimate fails, as a message naming the gate, or None when it
     passes all: min inliers, min fitness, max inlier RMSE (m), max ``ambiguity`` (the inliers of the
-    strongest different pose over the estimate's, :func:`dbenet_core.ransac.second_mode_inliers`),
+    strongest different pose over the estimate's, :func:`dbenet_core.ransac.second_mode_inliers`;
+    :func:`dbenet_core.registration.register_features` measures it only without a prior),
     and with a prior the max jump (m, deg) relative to it (without one the jump gates do not
     apply). A non-finite estimate fails first."""
     gates = config.gates

@@ -257,7 +257,7 @@ def register_features(
 
     num_inliers = int(mask.sum())
     ambiguity = 0.0
-    if math.isfinite(config.gates.max_ambiguity):
+    if prior is None and math.isfinite(config.gates.max_ambiguity):  # a prior picks the mode: the jump gates judge
         stage = time.perf_counter()
         second = second_mode_inliers(source_matched, target_matched, local, config, estimate.iterations)
         ambiguity = second / max(num_inliers, 1)

@@ -176,6 +176,9 @@ def test_a_repeated_structure_is_refused_as_ambiguous_and_a_unique_one_is_not(te
     assert result.ambiguity > 0.6 and not result.accepted
     assert result.reason.startswith("gate max_ambiguity")
     assert result.to_dict()["ambiguity"] == result.ambiguity
+    with_prior = register(source, target, config, prior=KNOWN_MOTION)
+    assert with_prior.ambiguity == 0.0 and not (with_prior.reason or "").startswith("gate max_ambiguity"), \
+        "a prior picks the mode: the jump gates judge, not the ambiguity gate"
     unique = register_features(*terrain_features, config)
     assert unique.accepted and unique.ambiguity < 0.2
     assert "second_mode" in unique.timings

@@ -171,12 +171,12 @@ class GateConfig:
     min_fitness: float = 0.05
     max_inlier_rmse_factor: float = 1.0
     max_ambiguity: float = 0.5
+    max_translation: float = math.inf
+    max_rotation_deg: float = math.inf
 
     def __post_init__(self) -> None:
         if not self.max_ambiguity > 0.0:
             raise ConfigError(f"gates.max_ambiguity must be positive (math.inf: not measured), got {self.max_ambiguity!r}")
-    max_translation: float = math.inf
-    max_rotation_deg: float = math.inf
 
 
 @dataclass

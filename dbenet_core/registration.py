@@ -26,6 +26,7 @@ import numpy as np
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.errors import InputError
 from dbenet_core.estimation import (
+    check_ambiguity,
     check_gates,
     covariance_from_information,
     evaluate,
@@ -64,6 +65,9 @@ class RegistrationResult:
     cloud (metres, that cloud's own frame); ``correspondences`` ``[K, 2]`` int64 holds the matched
     ``(source row, target row)`` pairs into them, as Open3D's ``correspondence_set``, and
     ``inlier_mask`` ``[K]`` says which of them the final transform maps within the RANSAC distance.
+    ``ambiguity`` is the inliers of the strongest different pose over ``num_inliers``
+    (:func:`dbenet_core.ransac.second_mode_inliers`), measured only without a prior, for an
+    estimate that passed the other gates, and when ``gates.max_ambiguity`` is finite; else 0.
     """
 
     transformation: np.ndarray
@@ -256,13 +260,14 @@ def register_features(
     timings["refine"] = time.perf_counter() - stage
 
     num_inliers = int(mask.sum())
+    reason = check_gates(num_inliers, fitness, rmse, transformation, prior, config)
     ambiguity = 0.0
-    if prior is None and math.isfinite(config.gates.max_ambiguity):  # a prior picks the mode: the jump gates judge
+    if reason is None and prior is None and math.isfinite(config.gates.max_ambiguity):  # a prior picks the mode
         stage = time.perf_counter()
         second = second_mode_inliers(source_matched, target_matched, local, config, estimate.iterations)
         ambiguity = second / max(num_inliers, 1)
         timings["second_mode"] = time.perf_counter() - stage
-    reason = check_gates(num_inliers, fitness, rmse, transformation, prior, config, ambiguity)
+        reason = check_ambiguity(ambiguity, config)
     timings["total"] = time.perf_counter() - started
     return RegistrationResult(
         transformation=transformation,

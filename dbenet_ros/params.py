@@ -155,7 +155,8 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     Spec("max_inlier_rmse", "Gate: maximum inlier RMSE (metres)", "gates", "max_inlier_rmse_factor", (1e-4, 100.0),
          to_field=_metres_to_factor, from_field=_factor_to_metres),
     Spec("max_ambiguity", "Gate: largest share of the estimate's inliers that a different pose may explain "
-         "(a repeated structure; .inf: not measured, saves a second RANSAC)", "gates", "max_ambiguity", (1e-3, INF)),
+         "(a repeated structure); registrations without a motion prior only, with one the jump gates judge "
+         "(.inf: not measured, saves a second RANSAC)", "gates", "max_ambiguity", (1e-3, INF)),
     Spec("max_translation", "Jump gate: largest deviation in translation from the motion prior (metres, .inf: "
          "none); sequential mode only, pair mode has no prior", "gates", "max_translation", (0.0, INF)),
     Spec("max_rotation_deg", "Jump gate: largest deviation in rotation from the motion prior (degrees, .inf: "

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 from dbenet_core.config import ConfigError, GateConfig, RefineConfig, RegistrationConfig
 from dbenet_core.estimation import (
     UNKNOWN_VARIANCE,
+    check_ambiguity,
     check_gates,
     covariance_from_information,
     open3d_to_xyzrpy,
@@ -47,8 +48,8 @@ def test_gates_name_the_failing_gate():
                                           max_ambiguity=0.7))
     step = make_transform(np.eye(3), [0.3, 0.0, 0.0])
     assert check_gates(50, 0.5, 0.01, step, None, config) is None
-    assert check_gates(50, 0.5, 0.01, step, None, config, ambiguity=0.7) is None
-    assert "max_ambiguity" in check_gates(50, 0.5, 0.01, step, None, config, ambiguity=0.75)
+    assert check_ambiguity(0.7, config) is None
+    assert "max_ambiguity" in check_ambiguity(0.75, config)
     assert "min_inliers" in check_gates(5, 0.5, 0.01, step, None, config)
     assert "min_fitness" in check_gates(50, 0.1, 0.01, step, None, config)
     assert "max_inlier_rmse" in check_gates(50, 0.5, 1.0, step, None, config)

@@ -181,3 +181,7 @@ def test_config_presets_round_trip_and_bad_values_are_refused():
         ModelConfig(neighbor_limits=[30, 30])
     with pytest.raises(ModelConfigError, match="conv1_kernel_size"):
         ModelConfig(conv1_kernel_size=4)
+    with pytest.raises(ModelConfigError, match="sfcn_width"):
+        ModelConfig(sfcn_width=0.0)
+    with pytest.raises(ModelConfigError, match="kpfcn_width"):
+        ModelConfig(kpfcn_width=-0.5)

@@ -22,7 +22,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core import yardstick  # noqa: E402
-from dbenet_core.features import set_torch_threads  # noqa: E402
 
 MEASURED_ONLY = 1e9
 """A finite ``max_ambiguity`` that no estimate reaches: the second search runs, the gate never refuses."""
@@ -50,23 +49,16 @@ def sweep_table(trials: list[yardstick.Trial], thresholds: list[float]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
-    parser.add_argument("--groups", nargs="+", choices=sorted(yardstick.REAL_GROUPS), default=["hilti", "kitti"])
-    parser.add_argument("--poses", type=int, default=10)
+    yardstick.add_trial_arguments(parser)
+    parser.set_defaults(shared_data=Path(__file__).resolve().parents[2] / "shared" / "data", groups=["hilti", "kitti"], threads=1)
     parser.add_argument("--thresholds", type=float, nargs="+", default=[0.5, 0.6, 0.7])
-    parser.add_argument("--indoor-model")
-    parser.add_argument("--outdoor-model")
-    parser.add_argument("--descriptors", nargs="+", choices=("dbenet", "network", "fpfh"), default=["dbenet", "fpfh"])
     parser.add_argument("--hilti-frames", type=int, nargs=2, metavar=("FIRST", "STOP"),
                         default=[yardstick.HILTI_TEST_FRAMES.start, yardstick.HILTI_TEST_FRAMES.stop])
-    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    set_torch_threads(args.threads)
-    configs = yardstick.descriptor_configs({"indoor": args.indoor_model, "outdoor": args.outdoor_model}, args.threads)
+    pairs, configs = yardstick.prepare(args, range(*args.hilti_frames))
     configs = {label: {setting: config.replace(gates=dataclasses.replace(config.gates, max_ambiguity=MEASURED_ONLY))
-                       for setting, config in configs[label].items()} for label in args.descriptors}
-    pairs = yardstick.load_pairs(args.shared_data, tuple(args.groups), hilti_frames=range(*args.hilti_frames))
-    trials = yardstick.run_trials(pairs, configs, args.poses)
+                       for setting, config in settings.items()} for label, settings in configs.items()}
+    trials = yardstick.run_trials(pairs, configs, args.poses, args.seed, not args.quiet)
     print(f"correct / wrong acceptances of the re-posed trials ({args.poses} poses a pair), "
           f"Hilti keyframes {args.hilti_frames[0]}-{args.hilti_frames[1] - 1}")
     print(sweep_table(trials, args.thresholds))

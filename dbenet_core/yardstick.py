@@ -319,8 +319,9 @@ def _pose_count(text: str) -> int:
     return count
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``dbenet eval real``."""
+def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that choose the yardstick's pairs, models, descriptors and poses (shared by
+    ``dbenet eval real`` and the ``bench/`` sweeps that run its trials)."""
     parser.add_argument("--shared-data", type=Path, default=Path("../shared/data"), help="the real data folder")
     parser.add_argument("--groups", nargs="+", choices=sorted(REAL_GROUPS), default=list(REAL_GROUPS))
     parser.add_argument("--poses", type=_pose_count, default=10, help="random poses per pair, besides the recorded one")
@@ -331,22 +332,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="dbenet: the model as shipped (fused with FPFH by its own weight); network: the same "
                              "model's network alone; fpfh")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
-    parser.add_argument("--out", type=Path, help="folder for yardstick.json and yardstick.md")
-    parser.add_argument("--walk", action="store_true",
-                        help="also run sequential odometry over the Hilti keyframes 20-29 with each descriptor")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Run the yardstick from parsed options; print the table, write JSON + Markdown to ``--out``."""
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``dbenet eval real``."""
+    add_trial_arguments(parser)
+    parser.add_argument("--out", type=Path, help="folder for yardstick.json and yardstick.md")
+    parser.add_argument("--walk", action="store_true",
+                        help="also run sequential odometry over the Hilti keyframes 20-29 with each descriptor")
+
+
+def prepare(args: argparse.Namespace, hilti_frames: range = HILTI_TEST_FRAMES
+            ) -> tuple[list[RealPair], dict[str, dict[str, RegistrationConfig]]]:
+    """The pairs and per-descriptor configurations that :func:`add_trial_arguments`' options name;
+    applies ``--threads`` to torch once (the library leaves its process-wide setting alone).
+    ``hilti_frames``: the Hilti keyframes to pair (the test split unless a sweep on training data asks)."""
     if not (args.shared_data / "3dmatch").is_dir():
         from dbenet_core.io import PointCloudIOError
 
         raise PointCloudIOError(f"{args.shared_data} holds no real data (no 3dmatch/ folder): pass --shared-data")
-    set_torch_threads(args.threads)  # once, here: the library leaves torch's process-wide setting alone
+    set_torch_threads(args.threads)
     configs = descriptor_configs({"indoor": args.indoor_model, "outdoor": args.outdoor_model}, args.threads)
-    configs = {label: configs[label] for label in args.descriptors}
-    pairs = load_pairs(args.shared_data, tuple(args.groups))
+    return load_pairs(args.shared_data, tuple(args.groups), hilti_frames), {label: configs[label] for label in args.descriptors}
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Run the yardstick from parsed options; print the table, write JSON + Markdown to ``--out``."""
+    pairs, configs = prepare(args)
     trials = run_trials(pairs, configs, args.poses, args.seed, not args.quiet)
     summary = summarise(trials)
     report = {"poses": args.poses, "seed": args.seed, "groups": args.groups,

@@ -35,6 +35,12 @@ def check_fpfh_head(radius_factors: list[float], max_nn: list[int], hidden: int,
     return [float(factor) for factor in radius_factors], [int(limit) for limit in max_nn]
 
 
+def scaled_width(channels: int, width: float) -> int:
+    """``channels`` scaled by a layer-width factor (``ModelConfig.sfcn_width`` / ``kpfcn_width``),
+    rounded, at least 1; 1.0 keeps the published layout."""
+    return max(1, round(channels * width))
+
+
 @dataclass
 class ModelConfig:
     """Architecture of DBENet (``variant="dbenet"``) or its SFCN-only FCGF variant (``"fcgf"``).

@@ -19,8 +19,11 @@ import torch
 from torch import nn
 
 FPFH_BINS = 33
+# The head's input is fixed by what it was trained on, so these stay here and do not follow a
+# preset's DescriptorConfig (whose defaults, 5 / 2 voxels and 30 normal neighbours, they equal): a
+# user who changes the preset's FPFH radii must not silently change a trained head's input.
 BASE_RADIUS_VOXELS = 5.0
-NORMAL_RADIUS_VOXELS = 2.0  # the presets' fpfh_normal_radius_factor
+NORMAL_RADIUS_VOXELS = 2.0
 NORMAL_MAX_NN = 30
 
 

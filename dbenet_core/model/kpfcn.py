@@ -10,6 +10,7 @@ from torch import Tensor, nn
 from dbenet_core.kpconv.blocks import Neighborhood, ResnetBottleneckBlock, SimpleBlock
 from dbenet_core.kpconv.errors import KPConvError
 from dbenet_core.kpconv.pyramid import KPConvPyramid
+from dbenet_core.model.config import scaled_width
 
 # (block kind, output channels); every strided block moves to the next KPConv layer.
 ARCHITECTURE = (
@@ -76,7 +77,7 @@ class KPFCN(nn.Module):
         super().__init__()
         blocks, layers, layer, width = [], [], 0, in_channels
         for kind, base in ARCHITECTURE:
-            channels = max(1, round(base * width_scale))
+            channels = scaled_width(base, width_scale)
             dl = first_subsampling_dl * 2**layer
             radius, extent = conv_radius * dl, kp_extent * dl
             if kind == "simple":

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from dbenet_core.model.config import scaled_width
 from dbenet_core.sparse import SparseBatchNorm, SparseConv3d, SparseTensor, cat
 
 CHANNELS = (32, 64, 128, 256)
@@ -22,7 +23,7 @@ TR_CHANNELS = (64, 64, 64, 128)
 def scaled_channels(width: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """Encoder and decoder widths of an SFCN ``width`` times as wide as FCGF's (1.0: ResUNetBN2C's
     :data:`CHANNELS` / :data:`TR_CHANNELS`, the layout FCGF and IMFNet checkpoints have)."""
-    return tuple(max(1, round(c * width)) for c in CHANNELS), tuple(max(1, round(c * width)) for c in TR_CHANNELS)
+    return tuple(scaled_width(c, width) for c in CHANNELS), tuple(scaled_width(c, width) for c in TR_CHANNELS)
 
 
 def relu(x: SparseTensor) -> SparseTensor:

@@ -49,6 +49,13 @@ class Raycaster:
         return Hits(t=t, triangle=triangle, cos_incidence=np.where(hit, cos_incidence, 0.0).astype(np.float32))
 
 
+    def surface_colors(self, points_world: np.ndarray) -> np.ndarray:
+        """RGB [N, 3] float32 of the triangle closest to each world-frame point [N, 3] (metres)."""
+        query = o3d.core.Tensor(np.ascontiguousarray(points_world, dtype=np.float32))
+        triangle = self._scene.compute_closest_points(query)["primitive_ids"].numpy().astype(np.int64)
+        return np.asarray(self.mesh.colors[triangle], dtype=np.float32)
+
+
 def rotate(vectors: np.ndarray, R: np.ndarray) -> np.ndarray:
     """``vectors`` [M, 3] rotated by the 3 x 3 ``R`` (einsum: unlike ``@`` it does not hit BLAS
     thread contention on a loaded machine, where it is about 8 times faster for M ~ 1e5)."""

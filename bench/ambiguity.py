@@ -1,7 +1,8 @@
 """What the ambiguity gate (``gates.max_ambiguity``) keeps and refuses, on the yardstick's pairs.
 
     .venv/bin/python bench/ambiguity.py [--groups hilti kitti] [--poses 10] [--thresholds 0.5 0.6 0.7]
-        [--indoor-model M] [--outdoor-model M] [--descriptors dbenet fpfh] [--hilti-frames 0 20]
+        [--hilti-frames 0 20] [the other options of dbenet eval real's trials: --indoor-model M,
+        --outdoor-model M, --descriptors dbenet fpfh, --seed S, --threads 1, --quiet, --shared-data D]
 
 Registers every pair of the groups at its recorded pose and ``--poses`` random ones
 (``yardstick.run_trials``) with the ambiguity measured but not applied, then prints per group and

@@ -331,7 +331,7 @@ def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--descriptors", nargs="+", choices=("dbenet", "network", "fpfh"), default=["dbenet", "fpfh"],
                         help="dbenet: the model as shipped (fused with FPFH by its own weight); network: the same "
                              "model's network alone; fpfh")
-    parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    parser.add_argument("--threads", type=int, help="torch threads (default: %(default)s; None: torch's own setting)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -331,11 +331,12 @@ def test_tsdf_fragments_are_closed_surfaces_at_the_voxel_spacing() -> None:
 
 
 def test_tsdf_fragment_points_take_the_colour_of_the_surface_they_lie_on() -> None:
+    T_world_camera = pose(0.8, (1.0, -2.0, 0.3))  # not the identity: the colours are looked up in the world
     builder = MeshBuilder()
-    builder.add(box(8.0, 8.0, 0.02), pose(0.0, (0.0, 0.0, 2.5)), 0.5, (0.9, 0.1, 0.1))  # a red wall 2.5 m ahead
-    builder.add(box(0.4, 0.4, 0.4), pose(0.0, (0.0, 0.0, 1.2)), 0.5, (0.1, 0.1, 0.9))  # a blue box, front at 1.0 m
+    builder.add(box(8.0, 8.0, 0.02), T_world_camera @ pose(0.0, (0.0, 0.0, 2.5)), 0.5, (0.9, 0.1, 0.1))  # a red wall 2.5 m ahead
+    builder.add(box(0.4, 0.4, 0.4), T_world_camera @ pose(0.0, (0.0, 0.0, 1.2)), 0.5, (0.1, 0.1, 0.9))  # a blue box, front at 1.0 m
     points, colors = tsdf_fragment(DepthCamera(stride=4), KinectNoise(), Raycaster(builder.build()),
-                                   np.tile(np.eye(4), (4, 1, 1)), TsdfOptions(), np.random.default_rng(0))
+                                   np.tile(T_world_camera, (4, 1, 1)), TsdfOptions(), np.random.default_rng(0))
     box_front, wall = points[:, 2] < 1.1, points[:, 2] > 2.4
     assert box_front.sum() > 100 and wall.sum() > 1000
     np.testing.assert_allclose(colors[box_front], np.tile([0.1, 0.1, 0.9], (box_front.sum(), 1)), atol=1e-6)

@@ -48,7 +48,6 @@ class Raycaster:
         cos_incidence = np.abs(np.einsum("ij,ij->i", normals, directions_world)) / np.maximum(lengths, 1e-12)
         return Hits(t=t, triangle=triangle, cos_incidence=np.where(hit, cos_incidence, 0.0).astype(np.float32))
 
-
     def surface_colors(self, points_world: np.ndarray) -> np.ndarray:
         """RGB [N, 3] float32 of the triangle closest to each world-frame point [N, 3] (metres)."""
         query = o3d.core.Tensor(np.ascontiguousarray(points_world, dtype=np.float32))

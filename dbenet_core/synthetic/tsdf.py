@@ -80,5 +80,4 @@ def tsdf_fragment(camera: DepthCamera, noise: KinectNoise, raycaster: Raycaster,
         points = points[np.all((points >= low) & (points <= high), axis=1)]
     if not len(points):
         return points, np.zeros((0, 3), np.float32)
-    colors = raycaster.surface_colors(transform_points(points, poses[0]))
-    return points, np.clip(colors, 0.0, 1.0)
+    return points, raycaster.surface_colors(transform_points(points, poses[0]))

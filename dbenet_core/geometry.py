@@ -48,6 +48,26 @@ def adjoint(transform: np.ndarray) -> np.ndarray:
     return result
 
 
+def change_frame(covariance: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
+    """A 6x6 left covariance (x, y, z, roll, pitch, yaw) of a pose perturbed in frame ``b``,
+    expressed in frame ``a``: ``Ad C Ad^T`` with the adjoint of ``T_a_b``."""
+    moved = adjoint(T_a_b)
+    return moved @ covariance @ moved.T
+
+
+def project_se3(transform: np.ndarray) -> np.ndarray:
+    """The rigid transform nearest a 4x4 ``transform``: its rotation projected onto SO(3) (SVD),
+    its translation kept, its last row ``0 0 0 1``; composing many of them cannot leave SE(3)."""
+    return make_transform(nearest_rotation(transform[:3, :3]), transform[:3, 3])
+
+
+def symmetric_positive_definite(covariance: np.ndarray, floor: float = 1e-12) -> np.ndarray:
+    """``covariance`` made symmetric with every eigenvalue at least ``floor`` (same units)."""
+    symmetric = (covariance + covariance.T) / 2.0
+    values, vectors = np.linalg.eigh(symmetric)
+    return (vectors * np.maximum(values, floor)) @ vectors.T
+
+
 def transform_from_xyz_rpy(values) -> np.ndarray:
     """4x4 transform from ``(x, y, z, roll, pitch, yaw)``: metres, and radians about the fixed axes
     X, then Y, then Z (``R = Rz(yaw) Ry(pitch) Rx(roll)``, as URDF ``rpy`` and tf2 write it)."""

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.geometry import adjoint, invert_transform, transform_from_xyz_rpy, transform_points
+from dbenet_core.geometry import change_frame, invert_transform, transform_from_xyz_rpy, transform_points
 from dbenet_core.odometry import OdometryStep
 from dbenet_core.registration import RegistrationResult
 from msg_tools.diagnostics import diagnostic_array
@@ -71,12 +71,6 @@ def compose_pose_covariance(pose_covariance: np.ndarray, T_odom_target: np.ndarr
     the odom frame with the adjoint of ``T_odom_target`` and added (independent increments).
     """
     return pose_covariance + change_frame(relative_covariance, T_odom_target)
-
-
-def change_frame(covariance: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
-    """A covariance of a pose perturbed in frame ``b`` expressed in frame ``a``: ``Ad C Ad^T``."""
-    moved = adjoint(T_a_b)
-    return moved @ covariance @ moved.T
 
 
 def twist_of(T_previous_current: np.ndarray, covariance: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

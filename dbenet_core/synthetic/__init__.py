@@ -7,6 +7,7 @@ in its seed and returns exact ground-truth poses. Writers put the data into the 
 See docs/SYNTHETIC.md.
 """
 
+from dbenet_core.synthetic.degenerate import DegenerateKind, generate_degenerate
 from dbenet_core.synthetic.drive import Drive, DriveOptions, generate_drive
 from dbenet_core.synthetic.errors import SyntheticError
 from dbenet_core.synthetic.fragments import (
@@ -34,9 +35,10 @@ from dbenet_core.synthetic.writers import (
 )
 
 __all__ = [
-    "LIDAR_MODELS", "THREEDMATCH_LIKE", "DepthCamera", "Drive", "DriveOptions", "Fragment", "FragmentPair",
-    "IndoorOptions", "IndoorScene", "KinectNoise", "SceneMesh", "SpinningLidar", "SyntheticError", "TsdfOptions",
-    "fragment_pairs", "generate_drive", "generate_indoor_fragments", "generate_indoor_scene", "generate_lidar_sequence",
-    "generate_site_walk", "lidar_model", "overlap_ratio", "synthesize_indoor", "synthesize_lidar",
-    "write_kitti_sequence", "write_threedmatch_test", "write_threedmatch_train",
+    "LIDAR_MODELS", "THREEDMATCH_LIKE", "DegenerateKind", "DepthCamera", "Drive", "DriveOptions", "Fragment",
+    "FragmentPair", "IndoorOptions", "IndoorScene", "KinectNoise", "SceneMesh", "SpinningLidar", "SyntheticError",
+    "TsdfOptions", "fragment_pairs", "generate_degenerate", "generate_drive", "generate_indoor_fragments",
+    "generate_indoor_scene", "generate_lidar_sequence", "generate_site_walk", "lidar_model", "overlap_ratio",
+    "synthesize_indoor", "synthesize_lidar", "write_kitti_sequence", "write_threedmatch_test",
+    "write_threedmatch_train",
 ]

@@ -65,8 +65,9 @@ def vehicle_poses(centreline: Centreline, ground: Ground, options: DriveOptions,
     """
     times = np.arange(num_scans) / options.rate_hz
     phase = rng.uniform(0.0, 2.0 * np.pi)
-    speed = options.speed * (1.0 + 0.1 * np.sin(2.0 * np.pi * times / 20.0 + phase))
-    arc_length = np.concatenate([[0.0], np.cumsum(speed[:-1] / options.rate_hz)])
+    # speed v (1 + 0.1 sin(2 pi t / 20 + phase)), integrated exactly: the path is the same at any rate
+    arc_length = options.speed * (times - 0.1 * 20.0 / (2.0 * np.pi)
+                                  * (np.cos(2.0 * np.pi * times / 20.0 + phase) - np.cos(phase)))
     poses = np.empty((num_scans, 4, 4))
     for i, s in enumerate(arc_length):
         xy, heading = centreline.frame(float(s), options.lane_offset)

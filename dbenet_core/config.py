@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from dbenet_core.errors import InputError
 
@@ -239,38 +239,47 @@ TrackingMode = Literal["hybrid", "learned"]
 @dataclass
 class OdometryConfig:
     """Sequential odometry (:class:`dbenet_core.odometry.Odometry`); metres, degrees, seconds.
+    Nothing assumes a scan rate: times are in periods of the stream where a rate matters.
 
     ``tracking``: ``hybrid`` tracks every scan with ICP against a local map of keyframes
     (:mod:`dbenet_core.tracking`) and runs the learned global registration at start-up, on
-    keyframes (every ``keyframe_distance`` m or ``keyframe_seconds`` s) as a check against the
-    previous keyframe, and when tracking fails; ``learned`` registers every scan globally.
+    keyframes as a check against the previous keyframe, and when tracking fails; ``learned``
+    registers every scan globally.
 
     Tracking: scans downsampled to ``tracking_voxel`` m (the source) and the map to half of it;
-    the map holds the last ``map_keyframes`` keyframes. The ICP correspondence distance is 3 sigma
-    of KISS-ICP's adaptive threshold, starting at ``initial_threshold`` m; motions below
-    ``min_motion`` m do not update it. A tracked scan fails when fewer than ``min_fitness`` of its
-    points find a map point, the inlier RMSE exceeds ``max_rmse`` m, the smallest eigenvalue of the
-    translation (or rotation) information is below ``min_information_ratio`` of the largest (a
-    corridor or open field where ICP slides), or the estimate moves more than ``max_correction``
-    m / ``max_correction_deg`` from the prior.
+    the map holds the last ``map_keyframes`` keyframes; a keyframe every ``keyframe_distance`` m,
+    ``keyframe_rotation_deg`` or ``keyframe_seconds`` (at least two periods). The ICP
+    correspondence distance is 3 sigma of KISS-ICP's adaptive threshold, starting at
+    ``initial_threshold`` m; motions below ``min_motion`` m do not update it. A tracked scan fails
+    when fewer than ``min_fitness`` of its points find a map point or the inlier RMSE exceeds
+    ``max_rmse`` m. Along a direction whose share of the information is below
+    ``min_information_share`` (:mod:`dbenet_core.degeneracy`; a corridor, open ground) the motion
+    comes from the prior, with a WARN, and its standard deviation grows with the time t travelled
+    blind as sigma_v t + a t^2 / 2 (:mod:`dbenet_core.odometry.blind`): sigma_v is the prior's RMS
+    departure per second, or ``blind_speed`` m/s (``blind_turn_rate_deg``) when the segment never
+    observed that motion; a is ``blind_acceleration`` m/s^2 (``blind_angular_acceleration_deg``).
+
+    Jump gate: a tracked pose that departs from the prior by more than ``jump_sigmas`` times the
+    RMS departure of recent tracked scans (at least ``max_correction`` m / ``max_correction_deg``),
+    per period elapsed, stands only when tracking from a second seed converges to the same pose.
 
     Checks: a keyframe's global estimate that differs from the tracker by more than
     ``check_tolerance`` m or ``check_tolerance_deg`` is a WARN and corrects the pose.
-
     Recovery after a tracking failure also tries the scan turned by each of ``recovery_yaws_deg``
-    about its z axis: the outdoor model found 446 inliers for a synthetic pair 20 m apart, 45 for
-    one turned 45 degrees and 2 (rejected) for one turned 90 degrees.
+    about its z axis (the learned descriptors are not invariant to large turns: docs/ROS.md).
 
-    Streams: the constant-velocity prior extrapolates at most ``max_prior_seconds``; after a longer
-    gap the scan is registered without a prior. ``reinitialize_on_frame_change``: a new
+    Streams: a scan more than ``gap_periods`` periods after the last pose comes after a gap (a WARN,
+    the jump gate widened, a keyframe check at once). ``reinitialize_on_frame_change``: a new
     frame_id is a new sensor. After ``max_consecutive_rejections`` failed scans in a row the next
-    scan starts a new segment.
+    scan starts a new segment; after that many stamps in a row that do not advance, so does the
+    stream's next scan.
     """
 
     tracking: TrackingMode = "hybrid"
     tracking_voxel: float = 1.0
     map_keyframes: int = 5
     keyframe_distance: float = 5.0
+    keyframe_rotation_deg: float = 20.0
     keyframe_seconds: float = 2.0
     initial_threshold: float = 2.0
     min_motion: float = 0.1
@@ -278,23 +287,35 @@ class OdometryConfig:
     threads: int = 1
     min_fitness: float = 0.5
     max_rmse: float = 0.6
-    min_information_ratio: float = 1e-3
+    min_information_share: float = 0.01
+    blind_speed: float = 10.0
+    blind_turn_rate_deg: float = 90.0
+    blind_acceleration: float = 1.0
+    blind_angular_acceleration_deg: float = 10.0
+    jump_sigmas: float = 3.0
     max_correction: float = 1.0
     max_correction_deg: float = 5.0
     check_tolerance: float = 0.3
     check_tolerance_deg: float = 1.0
-    max_prior_seconds: float = 0.5
+    gap_periods: float = 3.0
     reinitialize_on_frame_change: bool = True
     max_consecutive_rejections: int = 5
     recovery_yaws_deg: tuple[float, ...] = (90.0, 180.0, 270.0)
 
     def __post_init__(self) -> None:
-        if self.tracking not in ("hybrid", "learned"):
-            raise ConfigError(f"odometry.tracking must be 'hybrid' or 'learned', got {self.tracking!r}")
-        for name in ("tracking_voxel", "keyframe_distance", "keyframe_seconds", "initial_threshold",
-                     "max_rmse", "max_prior_seconds"):
+        if self.tracking not in get_args(TrackingMode):
+            raise ConfigError(f"odometry.tracking must be one of {list(get_args(TrackingMode))}, got {self.tracking!r}")
+        for name in ("tracking_voxel", "keyframe_distance", "keyframe_rotation_deg", "keyframe_seconds",
+                     "initial_threshold", "max_rmse", "jump_sigmas", "gap_periods"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"odometry.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("blind_speed", "blind_turn_rate_deg", "blind_acceleration", "blind_angular_acceleration_deg",
+                     "max_correction", "max_correction_deg", "check_tolerance",
+                     "check_tolerance_deg"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"odometry.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.min_information_share < 1.0:
+            raise ConfigError(f"odometry.min_information_share must be in [0, 1), got {self.min_information_share!r}")
         for name in ("map_keyframes", "icp_iterations", "threads", "max_consecutive_rejections"):
             _check_optional_count(f"odometry.{name}", getattr(self, name))
 

@@ -2,6 +2,8 @@
 against a local map of recent keyframes, from the constant-velocity prior, with KISS-ICP's
 adaptive correspondence threshold and deskewing by per-point times; health checks say when the
 estimate cannot be trusted (then :class:`dbenet_core.odometry.Odometry` registers globally).
+Along directions the geometry does not constrain (:mod:`dbenet_core.degeneracy`) the estimate
+keeps the prior's motion. Jumps from the prior are judged by the odometry, which knows the motion.
 
 Frames: poses are ``T_odom_sensor``; the map's points are in ``odom``; metres, seconds, degrees.
 Why small_gicp GICP and these voxel sizes: docs/BENCHMARKS.md "Tracking ICP".
@@ -17,12 +19,15 @@ import small_gicp
 from scipy.spatial.transform import Rotation
 
 from dbenet_core.config import OdometryConfig
+from dbenet_core.degeneracy import Degeneracy, find_degeneracy, remap
 from dbenet_core.estimation import covariance_from_information
-from dbenet_core.geometry import adjoint, crop_range, invert_transform, motion_magnitude, transform_points
+from dbenet_core.geometry import change_frame, crop_range, invert_transform, motion_magnitude, project_se3, transform_points
 
 # small_gicp's information matrix is over (rotation, translation) of a perturbation on the right
 # (in the source frame); the package's covariances are (x, y, z, roll, pitch, yaw) on the left.
 TRANSLATION_FIRST = np.r_[3:6, 0:3]
+# With a poor guess (a second seed, after a gap) the first ICP pass reaches this many tracking voxels.
+POOR_GUESS_REACH = 10.0
 # The adaptive threshold measures a rotation error as its arc at the maximum range (KISS-ICP);
 # with an unbounded range (the indoor preset) the arc is taken at this range (m).
 MAX_ARC_RANGE = 100.0
@@ -94,7 +99,7 @@ class LocalMap:
         keyframes = list(self.keyframes)
         first = next((index for index, keyframe in enumerate(keyframes) if keyframe is since), 0)
         for keyframe in keyframes[first:]:
-            keyframe.pose = correction @ keyframe.pose
+            keyframe.pose = project_se3(correction @ keyframe.pose)
         self._target = None
 
     def target(self) -> tuple[small_gicp.PointCloud, small_gicp.KdTree]:
@@ -113,9 +118,10 @@ class LocalMap:
 class TrackResult:
     """A tracked scan: ``pose`` (T_odom_sensor), ``reason`` None when every health check passed,
     fitness (fraction of the scan's downsampled points with a map point within ``tracking_voxel``)
-    and the RMSE of those distances (m), ``covariance`` (6x6, x y z roll pitch yaw in odom of a small
-    motion applied on the left of the pose), the correspondence distance used (m), the points
-    after deskewing (sensor frame) and ICP iterations."""
+    and the RMSE of those distances (m), ``local_covariance`` (6x6, x y z roll pitch yaw of a small
+    motion on the right of the pose, in the sensor frame), the correspondence distance used (m), the
+    points after deskewing (sensor frame), ICP iterations and the directions the map did not
+    constrain (``degeneracy``, sensor frame; the pose keeps the prior's motion along them)."""
 
     pose: np.ndarray
     reason: str | None
@@ -123,10 +129,16 @@ class TrackResult:
     inlier_rmse: float
     num_inliers: int
     num_points: int
-    covariance: np.ndarray
+    local_covariance: np.ndarray
     distance: float
     points: np.ndarray
     iterations: int
+    degeneracy: Degeneracy
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The covariance in odom, of a small motion applied on the left of the pose."""
+        return change_frame(self.local_covariance, self.pose)
 
 
 class Tracker:
@@ -149,42 +161,48 @@ class Tracker:
             points = deskew(points, np.asarray(times, dtype=np.float64), scan_motion)
         return crop_range(points, self.min_range, self.max_range)
 
-    def track(self, points: np.ndarray, prior_pose: np.ndarray, jump_check: bool = True) -> TrackResult:
-        """Register prepared ``[N, 3]`` points (sensor frame) to the map from ``prior_pose``
-        (T_odom_sensor) and run the health checks (the jump from the prior only with
-        ``jump_check``; without it, a poor guess, a second pass at 2 ``tracking_voxel`` refines the
-        first); the map must hold a keyframe."""
+    def track(self, points: np.ndarray, seed_pose: np.ndarray, prior_pose: np.ndarray | None = None,
+              poor_guess: bool = False) -> TrackResult:
+        """Register prepared ``[N, 3]`` points (sensor frame) to the map from ``seed_pose``
+        (T_odom_sensor) and run the health checks; along the directions the map does not constrain
+        the pose keeps ``prior_pose`` (default: the seed). ``poor_guess``: the first pass reaches at least
+        ``POOR_GUESS_REACH`` voxels and a second at 2 ``tracking_voxel`` refines it. The map must hold a keyframe."""
         config = self.config
+        prior_pose = seed_pose if prior_pose is None else prior_pose
         source = small_gicp.voxelgrid_sampling(points, config.tracking_voxel, config.threads)
         small_gicp.estimate_covariances(source, num_neighbors=10, num_threads=config.threads)
         target, tree = self.map.target()
         distance = 3.0 * self.threshold.sigma
         result = None
-        for guess_distance in (distance,) if jump_check else (distance, 2.0 * config.tracking_voxel):
-            result = small_gicp.align(target, source, tree, init_T_target_source=prior_pose if result is None
+        wide = max(distance, POOR_GUESS_REACH * config.tracking_voxel)
+        for guess_distance in (wide, 2.0 * config.tracking_voxel) if poor_guess else (distance,):
+            result = small_gicp.align(target, source, tree, init_T_target_source=seed_pose if result is None
                                       else result.T_target_source, registration_type="GICP",
                                       max_correspondence_distance=guess_distance, num_threads=config.threads,
                                       max_iterations=config.icp_iterations)
-        pose = np.asarray(result.T_target_source)
         source_points = source.points()[:, :3]
+        information = np.asarray(result.H)[np.ix_(TRANSLATION_FIRST, TRANSLATION_FIRST)]
+        degeneracy = find_degeneracy(information, source_points, config.min_information_share)
+        pose = np.asarray(result.T_target_source)
+        if np.isfinite(pose).all():
+            pose = project_se3(remap(prior_pose, pose, degeneracy) if degeneracy.any else pose)
         _, squared = tree.batch_nearest_neighbor_search(transform_points(source_points, pose), config.threads)
         squared = np.asarray(squared)
         inliers = squared <= config.tracking_voxel**2
         num_inliers = int(inliers.sum())
         fitness = num_inliers / max(len(source_points), 1)
         rmse = float(np.sqrt(squared[inliers].mean())) if num_inliers else float("inf")
-        information = np.asarray(result.H)[np.ix_(TRANSLATION_FIRST, TRANSLATION_FIRST)]
-        reason = self._health(pose, prior_pose if jump_check else None, fitness, rmse, information)
-        return TrackResult(pose, reason, fitness, rmse, num_inliers, len(source_points),
-                           self._covariance(pose, information, float(result.error), num_inliers),
-                           distance, points, int(result.iterations))
+        reason = self._health(pose, fitness, rmse, degeneracy)
+        local = covariance_from_information(information, np.sqrt(2.0 * float(result.error) / max(3 * num_inliers - 6, 1)),
+                                            num_inliers)
+        return TrackResult(pose, reason, fitness, rmse, num_inliers, len(source_points), local, distance, points,
+                           int(result.iterations), degeneracy)
 
     def accept(self, result: TrackResult, prior_pose: np.ndarray) -> None:
         """Let an accepted estimate update the adaptive threshold."""
         self.threshold.update(invert_transform(prior_pose) @ result.pose)
 
-    def _health(self, pose: np.ndarray, prior_pose: np.ndarray | None, fitness: float, rmse: float,
-                information: np.ndarray) -> str | None:
+    def _health(self, pose: np.ndarray, fitness: float, rmse: float, degeneracy: Degeneracy) -> str | None:
         config = self.config
         if not np.isfinite(pose).all():
             return "tracking: the estimate holds NaN or infinite values"
@@ -192,25 +210,6 @@ class Tracker:
             return f"tracking fitness {fitness:.3f} < {config.min_fitness}"
         if rmse > config.max_rmse:
             return f"tracking inlier RMSE {rmse:.3f} m > {config.max_rmse} m"
-        for name, block in (("translation", information[:3, :3]), ("rotation", information[3:, 3:])):
-            eigenvalues = np.linalg.eigvalsh((block + block.T) / 2.0)
-            if not eigenvalues[-1] > 0 or eigenvalues[0] / eigenvalues[-1] < config.min_information_ratio:
-                return (f"tracking degenerate: {name} information eigenvalue ratio "
-                        f"{eigenvalues[0] / max(eigenvalues[-1], 1e-300):.2e} < {config.min_information_ratio}")
-        if prior_pose is None:
-            return None
-        rotation_deg, translation = motion_magnitude(invert_transform(prior_pose) @ pose)
-        if translation > config.max_correction or rotation_deg > config.max_correction_deg:
-            return (f"tracking jump: {translation:.2f} m / {rotation_deg:.1f} deg from the prior "
-                    f"(max {config.max_correction} m / {config.max_correction_deg} deg)")
+        if len(degeneracy.translation) == 3 or len(degeneracy.rotation) == 3:
+            return f"tracking degenerate in every direction of a block: {degeneracy.describe()}"
         return None
-
-    @staticmethod
-    def _covariance(pose: np.ndarray, information: np.ndarray, error: float, num_inliers: int) -> np.ndarray:
-        """Covariance of the pose on the left in odom: the GICP information scaled by the residual
-        variance factor (chi^2 = 2 x small_gicp's error over 3 residuals per inlier, 6 unknowns),
-        moved from the source frame by the pose's adjoint."""
-        variance_factor = 2.0 * error / max(3 * num_inliers - 6, 1)
-        local = covariance_from_information(information, np.sqrt(variance_factor), num_inliers)
-        moved = adjoint(pose)
-        return moved @ local @ moved.T

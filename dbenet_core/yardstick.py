@@ -50,7 +50,6 @@ LIDAR_MAX_SHIFT_M = 5.0
 HILTI_TEST_FRAMES = range(20, 30)
 HILTI_GAPS = (1, 2, 4)
 HILTI_TARGET_STRIDE = 2
-HILTI_PRIOR_SECONDS = 2.0  # the keyframes are 1.5 s apart: the motion prior must span one step
 KINECT_SPLITS = ((0, 1), (2, 3, 4)), ((0, 1, 2), (3, 4))
 # Open3D 0.20's ScalableTSDFVolume extracts no points from these frames; a UniformTSDFVolume over the
 # frames' bounds at 2 cm (below the indoor preset's 2.5 cm voxels) does.
@@ -235,7 +234,7 @@ def hilti_walk(shared_data: Path, descriptors: dict[str, dict[str, RegistrationC
     stamps = read_times(folder / "times.txt")[frames]
     walks = {}
     for label, configs in descriptors.items():
-        odometry = Odometry(configs["outdoor"], OdometryConfig(tracking="learned", max_prior_seconds=HILTI_PRIOR_SECONDS))
+        odometry = Odometry(configs["outdoor"], OdometryConfig(tracking="learned"))
         steps = [odometry.register_frame(sequence.scan(frame)[:, :3], float(stamp), "os0")
                  for frame, stamp in zip(frames, stamps)]
         poses = np.stack([step.pose for step in steps])

@@ -177,8 +177,15 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
          "odometry", "check_tolerance", (0.0, 100.0)),
     Spec("check_tolerance_deg", "Hybrid: keyframe check disagreement that WARNs and corrects the pose (degrees)",
          "odometry", "check_tolerance_deg", (0.0, 180.0)),
-    Spec("max_prior_seconds", "Longest extrapolation of the constant-velocity prior; after a longer gap the scan "
-         "is registered globally without jump gates (seconds)", "odometry", "max_prior_seconds", (0.001, 3600.0)),
+    Spec("gap_periods", "A scan more than this many periods of the stream after the last pose comes after a gap "
+         "(WARN, jump gate widened, a keyframe check at once)", "odometry", "gap_periods", (1.0, 1e6)),
+    Spec("keyframe_rotation_deg", "Hybrid: a new keyframe (and check) every this many degrees of turn", "odometry",
+         "keyframe_rotation_deg", (0.1, 360.0)),
+    Spec("jump_sigmas", "Hybrid: a tracked pose departing from the prior by more than this many RMS departures "
+         "(per period) must be confirmed from a second seed", "odometry", "jump_sigmas", (0.1, 100.0)),
+    Spec("min_information_share", "Hybrid: a direction with less than this share of the information is "
+         "unconstrained (degenerate): its motion comes from the prior", "odometry", "min_information_share",
+         (0.0, 0.99)),
     Spec("reinitialize_on_frame_change", "Re-initialise (a new sensor) when the clouds' frame_id changes",
          "odometry", "reinitialize_on_frame_change"),
     # outputs (OutputOptions)

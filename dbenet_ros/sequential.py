@@ -41,6 +41,8 @@ def report_values(step: OdometryStep) -> dict[str, object]:
         values.update(tracking_fitness=tracked.fitness, tracking_inlier_rmse_m=tracked.inlier_rmse,
                       tracking_distance_m=tracked.distance)
     values["last_check"] = step.check or "none"
+    if step.notes:
+        values["note"] = "; ".join(step.notes)
     return values
 
 

@@ -215,7 +215,7 @@ def test_bad_messages_give_diagnostics_and_no_pose_and_the_node_goes_on(context,
         "one point": np.ones((1, 3), np.float32),
         "two million points": rng.uniform(-50, 50, (2_000_000, 3)).astype(np.float32),
     }
-    first, last = START_NS, START_NS + 200_000_000  # within max_prior_seconds: no gap warning
+    first, last = START_NS, START_NS + 200_000_000  # two scans: no period yet, so no gap warning
     with running(context, **FAST) as (node, probe):
         probe.publish("points", drive.scans[0], first)
         probe.wait_status(first)
@@ -259,7 +259,8 @@ def test_a_30hz_burst_drops_frames_instead_of_queueing_them(context, drive) -> N
 
 def test_rejections_publish_no_pose_then_error_and_reinitialise(context, drive) -> None:
     stamps = [stamp_of(drive, i) for i in range(5)]
-    with running(context, min_inliers=10**7, max_consecutive_rejections=2, **FAST) as (node, probe):
+    # learned mode: every registration fails the inlier gate, and no tracking falls back on
+    with running(context, min_inliers=10**7, max_consecutive_rejections=2, tracking="learned", **FAST) as (node, probe):
         statuses = []
         for index, stamp in enumerate(stamps):
             probe.publish("points", drive.scans[index], stamp)

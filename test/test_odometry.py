@@ -58,20 +58,23 @@ def test_hybrid_tracks_and_recovers_from_a_kidnap_within_three_scans(drive):
         relative_error(steps, truth, 5, index), (RECOVERED_M, RECOVERED_DEG)))]
     assert recovered and recovered[0] <= 8, [relative_error(steps, truth, 5, index) for index in range(6, 9)]
     assert any("recovered by the learned registration" in warning for step in steps[6:] for warning in step.warnings)
+    first = next(index for index in range(6, 9) if steps[index].estimator == "learned" and steps[index].accepted)
+    assert all(step.estimator == "tracking" for step in steps[first + 1:]), "tracking resumes after the recovery"
 
 
-def test_a_two_second_gap_is_registered_globally_and_recovers_within_three_scans(drive):
+def test_a_two_second_gap_is_tracked_across_checked_at_once_and_right_within_three_scans(drive):
     scans, poses, times = drive
-    kept = [0, 1, 2, 3, 24, 25, 26]  # scans 4-23 missing: 2 s, about 20 m
+    kept = [0, 1, 2, 3, 24, 25, 26]  # scans 4-23 missing: 2 s, about 20 m, 21 periods of the stream
     odometry = Odometry(config(), OdometryConfig())
     steps = [odometry.register_frame(scans[i], float(times[i]), "velo") for i in kept]
     truth = [poses[i] for i in kept]
     assert steps[4].accepted, steps[4].reason
-    assert any("gap of 2.10 s" in warning for warning in steps[4].warnings)
-    # FPFH cannot register scans 20 m apart here (dbenet can): the scan is then tracked from the
-    # motion extrapolated over the gap, which the jump gates of the capped prior would refuse.
-    assert steps[4].estimator == "learned" or any("tracked across the gap" in w for w in steps[4].warnings)
+    assert any("gap of 2.10 s (21.0 periods of 0.100 s" in warning for warning in steps[4].warnings)
     assert step_status(steps[4], 5)[0] == "WARN"
+    # the motion extrapolated over the gap seeds tracking (no global registration for a scan that
+    # tracking can place), and the learned registration checks the scan at once
+    assert steps[4].estimator == "tracking"
+    assert steps[4].check is not None and steps[4].check != steps[3].check, "a keyframe check right after the gap"
     for index in range(4, 7):
         translation, rotation_deg = relative_error(steps, truth, 3, index)
         assert translation < RECOVERED_M and rotation_deg < RECOVERED_DEG, f"{index}: {translation:.3f} m"

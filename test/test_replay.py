@@ -143,12 +143,12 @@ def test_replay_refuses_bad_parameter_values_with_exit_2(synthetic_bag, tmp_path
 
 
 def test_a_reinitialisation_is_counted_once_not_as_a_rejection(synthetic_bag, tmp_path: Path) -> None:
-    """Every registration fails the inlier gate; after 1 rejection the next scan re-initialises:
-    first, rejected, re-initialised, rejected."""
+    """Every registration fails the inlier gate (learned mode: no tracking to fall back on); after 1
+    rejection the next scan re-initialises: first, rejected, re-initialised, rejected."""
     bag, _ = synthetic_bag
     out = tmp_path / "out"
     assert replay_main([str(bag), "--out", str(out), "--end", "4", *FAST, "-p", "min_inliers:=100000000",
-                        "-p", "max_consecutive_rejections:=1"]) == 0
+                        "-p", "max_consecutive_rejections:=1", "-p", "tracking:=learned"]) == 0
     counts = json.loads((out / "metrics.json").read_text())["counts"]
     assert (counts["frames"], counts["accepted"], counts["rejected"], counts["reinitialisations"]) == (4, 0, 2, 1)
     assert len(np.loadtxt(out / "trajectory_tum.txt", ndmin=2)) == 2, "the first and the re-initialised scan"

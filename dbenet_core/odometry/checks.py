@@ -1,6 +1,9 @@
 """Keyframe checks: each new map keyframe is registered by the learned registration against the
 newest global keyframe, in line (offline, deterministic) or on a worker thread (the node, where
-tracking never waits). A check returns its outcome; the coordinator applies it.
+tracking never waits). A check returns its outcome; the coordinator applies it. A correction
+never moves a pose along a direction that the check's own inliers do not constrain (their
+point-to-plane information, :mod:`dbenet_core.degeneracy`): a ground-only match must not slide
+the pose along the ground.
 
 Frames: poses T_s0_sk in the segment's odometry frame; seconds.
 """
@@ -11,9 +14,11 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from dbenet_core.config import RegistrationConfig
-from dbenet_core.geometry import invert_transform, motion_magnitude
+from dbenet_core.degeneracy import Degeneracy, find_degeneracy, point_to_plane_information, remap
+from dbenet_core.geometry import invert_transform, motion_magnitude, voxel_downsample
 from dbenet_core.odometry.keyframes import GlobalKeyframe
 from dbenet_core.registration import Features, RegistrationResult, compute_features, register_features
 from dbenet_core.tracking import Keyframe
@@ -59,8 +64,9 @@ class KeyframeChecks:
     """At most one check in flight (``skipped`` counts the keyframes not checked meanwhile); a
     global estimate that differs from the tracker by more than ``tolerance`` (m, deg) corrects it."""
 
-    def __init__(self, config: RegistrationConfig, tolerance: tuple[float, float], asynchronous: bool) -> None:
-        self.config, self.tolerance = config, tolerance
+    def __init__(self, config: RegistrationConfig, tolerance: tuple[float, float], min_information_share: float,
+                 asynchronous: bool) -> None:
+        self.config, self.tolerance, self.min_information_share = config, tolerance, min_information_share
         self._runner = ThreadPoolExecutor(1, thread_name_prefix="odometry-check") if asynchronous else _Synchronous()
         self._check: _Check | None = None
         self.skipped = 0
@@ -86,7 +92,8 @@ class KeyframeChecks:
             self.skipped += 1
             return
         prior = invert_transform(reference.pose) @ pose
-        future = self._runner.submit(_check_job, prepared.astype(np.float32), reference.features, self.config, prior)
+        future = self._runner.submit(_check_job, prepared.astype(np.float32), reference.features, self.config, prior,
+                                     self.min_information_share)
         self._check = _Check(reference, pose.copy(), keyframe, stamp_s, future)
 
     def poll(self) -> CheckOutcome | None:
@@ -95,24 +102,46 @@ class KeyframeChecks:
         if check is None or not check.future.done():
             return None
         self._check = None
-        features, result = check.future.result()
+        features, result, degeneracy = check.future.result()
         pose, correction = check.pose, None
         if not result.accepted:
             text = f"check rejected ({result.reason}); tracking kept"
         else:
             corrected = check.reference.pose @ result.transformation
+            if degeneracy.any:
+                corrected = remap(pose, corrected, degeneracy)
             rotation_deg, translation = motion_magnitude(invert_transform(pose) @ corrected)
             agreement = f"{translation:.2f} m / {rotation_deg:.2f} deg"
             if self.beyond_tolerance(invert_transform(pose) @ corrected):
                 correction, pose = corrected @ invert_transform(pose), corrected
                 text = f"check disagreed by {agreement}, over the tolerance: pose corrected by the learned registration"
+                if degeneracy.any:
+                    text += f" (not along the directions its inliers leave unconstrained: {degeneracy.describe()})"
             else:
                 text = f"check agreed within {agreement}"
         return CheckOutcome(GlobalKeyframe(pose.copy(), features, check.stamp), check.keyframe, correction, text)
 
 
-def _check_job(points: np.ndarray, reference: Features, config: RegistrationConfig,
-               prior: np.ndarray) -> tuple[Features, RegistrationResult]:
-    """Describe a keyframe and register it globally against ``reference`` from the tracker's ``prior``."""
+def _check_job(points: np.ndarray, reference: Features, config: RegistrationConfig, prior: np.ndarray,
+               min_information_share: float) -> tuple[Features, RegistrationResult, Degeneracy]:
+    """Describe a keyframe ([N, 3] points, its sensor frame), register it globally against
+    ``reference`` from the tracker's ``prior``, and find what its inliers leave unconstrained."""
     features = compute_features(points, config, "keyframe")
-    return features, register_features(features, reference, config, prior)
+    result = register_features(features, reference, config, prior)
+    source, _ = result.matched_points()
+    inliers = source[result.inlier_mask] if result.accepted else np.zeros((0, 3))
+    return features, result, find_degeneracy(_inlier_information(points, inliers, config.voxel.voxel_size), inliers,
+                                             min_information_share)
+
+
+def _inlier_information(points: np.ndarray, inliers: np.ndarray, voxel: float, neighbours: int = 20) -> np.ndarray:
+    """Point-to-plane information (6x6, the keyframe's frame) of ``inliers`` [K, 3], with each
+    normal fitted to the ``neighbours`` nearest of the keyframe's ``points`` downsampled to ``voxel`` m."""
+    cloud = np.asarray(voxel_downsample(points, voxel).points)
+    if len(inliers) == 0 or len(cloud) < 3:
+        return np.zeros((6, 6))
+    _, nearest = cKDTree(cloud).query(inliers, k=max(3, min(neighbours, len(cloud))))
+    patches = cloud[nearest]
+    patches = patches - patches.mean(axis=1, keepdims=True)
+    _, _, axes = np.linalg.svd(patches, full_matrices=False)
+    return point_to_plane_information(inliers, axes[:, -1, :])

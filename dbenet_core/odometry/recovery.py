@@ -19,19 +19,21 @@ from dbenet_core.config import RegistrationConfig
 from dbenet_core.geometry import change_frame, invert_transform, make_transform, transform_points
 from dbenet_core.odometry.keyframes import GlobalKeyframe
 from dbenet_core.registration import Features, RegistrationResult, compute_features, register_features
-from dbenet_core.tracking import Tracker
+from dbenet_core.tracking import Tracker, TrackResult
 
 
 @dataclass
 class Recovered:
     """A recovery's outcome: ``pose`` (T_s0_sk) and its ``covariance`` (odometry frame) when
-    ``reason`` is None; the scan's ``features`` and the last learned ``result`` (None: no keyframe)."""
+    ``reason`` is None; the scan's ``features``, the last learned ``result`` (None: no keyframe) and
+    tracking's refinement of it (its ``degeneracy`` says what the map leaves unconstrained there)."""
 
     pose: np.ndarray | None
     covariance: np.ndarray | None
     features: Features
     result: RegistrationResult | None
     reason: str | None
+    refined: TrackResult | None = None
 
 
 class Recovery:
@@ -67,11 +69,11 @@ class Recovery:
                     continue
                 pose = reference.pose @ result.transformation @ turn
                 covariance = change_frame(result.covariance, reference.pose)
-                refined = self.tracker.track(prepared, pose, jump_check=False)
+                refined = self.tracker.track(prepared, pose, poor_guess=True)
                 if refined.reason is None and self.beyond_tolerance(invert_transform(pose) @ refined.pose):
                     pose, covariance = refined.pose, refined.covariance
                 elif refined.reason is not None and yaw:  # a turned scan's estimate must pass the tracker's checks too (ground-only scans fool it)
                     continue
-                return Recovered(pose, covariance, features, result, None)
+                return Recovered(pose, covariance, features, result, None, refined if refined.reason is None else None)
         failure = "no keyframe" if result is None else result.reason
         return Recovered(None, None, features, result, f"learned registration failed ({failure})")

@@ -14,6 +14,7 @@ from typing import Literal
 
 import numpy as np
 
+from dbenet_core.geometry import symmetric_positive_definite
 from dbenet_core.registration import RegistrationResult
 from dbenet_core.tracking import TrackResult
 
@@ -31,7 +32,7 @@ class OdometryStep:
     the learned registration when it ran (also when it was rejected), ``tracking`` the tracker's
     estimate when tracking ran. ``reason`` says why a scan was rejected or refused; ``check`` is
     the outcome of the last keyframe check; ``warnings`` what deserves a WARN even when a pose was
-    published."""
+    published, ``notes`` what the diagnostics should say without a WARN (a confirmed jump)."""
 
     pose: np.ndarray
     accepted: bool
@@ -46,12 +47,15 @@ class OdometryStep:
     refused: bool = False
     check: str | None = None
     warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     @classmethod
     def estimated(cls, pose: np.ndarray, estimator: Estimator, motion: np.ndarray, covariance: np.ndarray,
                   **fields) -> "OdometryStep":
-        """A published pose ``pose`` found by ``estimator``: ``motion`` T_sj_sk and its ``covariance``."""
-        return cls(pose.copy(), True, False, 0, estimator=estimator, motion=motion, covariance=covariance, **fields)
+        """A published pose ``pose`` found by ``estimator``: ``motion`` T_sj_sk and its ``covariance``
+        (kept symmetric positive definite)."""
+        return cls(pose.copy(), True, False, 0, estimator=estimator, motion=motion,
+                   covariance=symmetric_positive_definite(covariance), **fields)
 
     @classmethod
     def rejected(cls, pose: np.ndarray, rejections: int, reason: str, **fields) -> "OdometryStep":

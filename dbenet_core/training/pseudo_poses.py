@@ -28,8 +28,10 @@ from dbenet_core.odometry import Odometry
 from dbenet_core.registration import Features, compute_features, register_features
 
 FEATURE_CACHE = 64
-PRIOR_SECONDS = 10.0
-LEARNED_ODOMETRY = OdometryConfig(tracking="learned", max_prior_seconds=PRIOR_SECONDS)
+# The scans an unlabelled bag yields may be sparse and uneven: the prior is kept (gated) across this
+# many periods of the stream.
+PRIOR_PERIODS = 20.0
+LEARNED_ODOMETRY = OdometryConfig(tracking="learned", gap_periods=PRIOR_PERIODS)
 
 
 @dataclass
@@ -93,7 +95,7 @@ class PairSummary:
 
 def sequential_trajectory(points: list[np.ndarray], stamps: np.ndarray, config: RegistrationConfig) -> PseudoTrajectory:
     """Scan-to-scan registration of every scan (``tracking="learned"``, the constant-velocity prior
-    kept across gaps of up to ``PRIOR_SECONDS``); scans that were never registered get no pose."""
+    kept across gaps of up to ``PRIOR_PERIODS`` periods); scans that were never registered get no pose."""
     odometry = Odometry(config, LEARNED_ODOMETRY)
     indices, poses, segments, segment = [], [], [], 0
     for index, cloud in enumerate(tqdm(points, desc="pseudo poses", unit="scan")):

@@ -13,12 +13,13 @@ import dataclasses
 import json
 import sys
 from importlib import import_module
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence, get_args
 
 import numpy as np
 
 from dbenet_core import yardstick
-from dbenet_core.config import PRESETS, ConfigError, PresetChoice, RegistrationConfig, choose_preset, preset, with_voxel_size
+from dbenet_core.config import (PRESETS, ConfigError, DescriptorName, PresetChoice, RegistrationConfig, choose_preset,
+                                 preset, with_voxel_size)
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
 from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 
@@ -121,7 +122,7 @@ def _add_pipeline_arguments(parser: argparse.ArgumentParser, default_preset: str
     automatic = default_preset == "auto"
     parser.add_argument("--preset", choices=(["auto"] if automatic else []) + sorted(PRESETS), default=default_preset,
                         help=f"default: {default_preset}" + (" (chosen from the clouds' extent and spacing)" if automatic else ""))
-    parser.add_argument("--descriptor", choices=["dbenet", "fpfh"], help="default: the preset's (dbenet)")
+    parser.add_argument("--descriptor", choices=get_args(DescriptorName), help="default: the preset's (dbenet)")
     parser.add_argument("--model", help="shipped model name (indoor, outdoor) or checkpoint path (default: the preset's)")
     parser.add_argument("--device", help="torch device of the network, e.g. cpu or cuda (default: the preset's, cpu)")
     parser.add_argument("--fpfh-weight", type=float,

@@ -258,6 +258,8 @@ class OdometryConfig:
     blind as sigma_v t + a t^2 / 2 (:mod:`dbenet_core.odometry.blind`): sigma_v is the prior's RMS
     departure per second, or ``blind_speed`` m/s (``blind_turn_rate_deg``) when the segment never
     observed that motion; a is ``blind_acceleration`` m/s^2 (``blind_angular_acceleration_deg``).
+    A tracked step's standard deviation is at least ``step_sigma_fraction`` of its motion on each
+    axis (ICP's own covariance is overconfident along weakly constrained directions).
 
     Jump gate: a tracked pose that departs from the prior by more than ``jump_sigmas`` times the
     RMS departure of recent tracked scans (at least ``max_correction`` m / ``max_correction_deg``),
@@ -288,6 +290,7 @@ class OdometryConfig:
     min_fitness: float = 0.5
     max_rmse: float = 0.6
     min_information_share: float = 0.01
+    step_sigma_fraction: float = 0.1
     blind_speed: float = 10.0
     blind_turn_rate_deg: float = 90.0
     blind_acceleration: float = 1.0
@@ -309,7 +312,7 @@ class OdometryConfig:
                      "initial_threshold", "max_rmse", "jump_sigmas", "gap_periods"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"odometry.{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("blind_speed", "blind_turn_rate_deg", "blind_acceleration", "blind_angular_acceleration_deg",
+        for name in ("step_sigma_fraction", "blind_speed", "blind_turn_rate_deg", "blind_acceleration", "blind_angular_acceleration_deg",
                      "max_correction", "max_correction_deg", "check_tolerance",
                      "check_tolerance_deg"):
             if not getattr(self, name) >= 0:

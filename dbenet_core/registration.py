@@ -37,7 +37,7 @@ from dbenet_core.estimation import (
     root_mean_square,
 )
 from dbenet_core.features import describe
-from dbenet_core.geometry import adjoint, crop_range, estimate_viewpoint, make_transform, random_sample_indices
+from dbenet_core.geometry import change_frame, crop_range, estimate_viewpoint, make_transform, random_sample_indices
 from dbenet_core.matching import correspondences
 from dbenet_core.ransac import ransac, second_mode_inliers
 
@@ -255,8 +255,8 @@ def register_features(
         information, constraining = point_to_point_information(target_matched[mask]), int(mask.sum())
         sigma = root_mean_square(residuals(source_matched[mask], target_matched[mask], local))
     transformation = _translation(target_origin) @ local @ _translation(-source_origin)
-    shift = adjoint(_translation(target_origin))  # a motion about the centred target frame -> about its origin
-    covariance = shift @ covariance_from_information(information, sigma, constraining) @ shift.T
+    # a motion about the centred target frame, expressed about its origin
+    covariance = change_frame(covariance_from_information(information, sigma, constraining), _translation(target_origin))
     timings["refine"] = time.perf_counter() - stage
 
     num_inliers = int(mask.sum())

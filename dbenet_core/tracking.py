@@ -28,6 +28,9 @@ from dbenet_core.geometry import change_frame, crop_range, invert_transform, mot
 TRANSLATION_FIRST = np.r_[3:6, 0:3]
 # With a poor guess (a second seed, after a gap) the first ICP pass reaches this many tracking voxels.
 POOR_GUESS_REACH = 10.0
+# A last ICP pass at this many tracking voxels, when the first reached further: far correspondences
+# (no robust kernel) bias a converged estimate by decimetres.
+FINE_REACH = 2.0
 # The adaptive threshold measures a rotation error as its arc at the maximum range (KISS-ICP);
 # with an unbounded range (the indoor preset) the arc is taken at this range (m).
 MAX_ARC_RANGE = 100.0
@@ -165,8 +168,9 @@ class Tracker:
               poor_guess: bool = False) -> TrackResult:
         """Register prepared ``[N, 3]`` points (sensor frame) to the map from ``seed_pose``
         (T_odom_sensor) and run the health checks; along the directions the map does not constrain
-        the pose keeps ``prior_pose`` (default: the seed). ``poor_guess``: the first pass reaches at least
-        ``POOR_GUESS_REACH`` voxels and a second at 2 ``tracking_voxel`` refines it. The map must hold a keyframe."""
+        the pose keeps ``prior_pose`` (default: the seed). The first pass reaches 3 sigma of the
+        adaptive threshold (``poor_guess``: at least ``POOR_GUESS_REACH`` voxels), a second at
+        ``FINE_REACH`` voxels refines it. The map must hold a keyframe."""
         config = self.config
         prior_pose = seed_pose if prior_pose is None else prior_pose
         source = small_gicp.voxelgrid_sampling(points, config.tracking_voxel, config.threads)
@@ -174,8 +178,9 @@ class Tracker:
         target, tree = self.map.target()
         distance = 3.0 * self.threshold.sigma
         result = None
-        wide = max(distance, POOR_GUESS_REACH * config.tracking_voxel)
-        for guess_distance in (wide, 2.0 * config.tracking_voxel) if poor_guess else (distance,):
+        fine = FINE_REACH * config.tracking_voxel
+        reach = max(distance, POOR_GUESS_REACH * config.tracking_voxel) if poor_guess else distance
+        for guess_distance in (reach, fine) if reach > fine else (reach,):
             result = small_gicp.align(target, source, tree, init_T_target_source=seed_pose if result is None
                                       else result.T_target_source, registration_type="GICP",
                                       max_correspondence_distance=guess_distance, num_threads=config.threads,

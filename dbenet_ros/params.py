@@ -24,7 +24,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, get_args
 
 from dbenet_core import config as core_config
 from dbenet_core.config import OdometryConfig, RegistrationConfig
@@ -123,7 +123,7 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     Spec("model", "Descriptor model: a shipped name (indoor, outdoor) or a checkpoint path (dbenet only)",
          "descriptor", "model"),
     Spec("descriptor", "Descriptor: dbenet (learned) or fpfh (hand-crafted)", "descriptor", "name",
-         choices=("dbenet", "fpfh")),
+         choices=get_args(core_config.DescriptorName)),
     Spec("device", "Torch device of the descriptor network: cpu or cuda[:N]", "descriptor", "device",
          choices=("cpu", "cuda")),
     Spec("threads", "Torch threads of the network, the feature matching and RANSAC, set once at start-up "
@@ -134,7 +134,7 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
          to_field=_weight_or_none, from_field=_none_to_negative),
     Spec("viewpoint", "Where FPFH normals face: origin (the cloud's frame is its sensor's) or estimate "
          "(estimated from the cloud: for clouds in a map or re-posed frame)", "descriptor", "viewpoint",
-         choices=("origin", "estimate")),
+         choices=get_args(core_config.ViewpointMode)),
     Spec("min_range", "Points closer than this to the sensor are dropped (metres)", "voxel", "min_range", (0.0, 1e4)),
     Spec("max_range", "Points farther than this from the sensor are dropped (metres, .inf: none)", "voxel",
          "max_range", (0.0, INF)),
@@ -149,7 +149,7 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
          to_field=_metres_to_factor, from_field=_factor_to_metres),
     Spec("ransac_time_budget", "Wall-time budget of RANSAC (seconds)", "ransac", "time_budget_s", (0.001, 600.0)),
     Spec("refine", "Refinement after RANSAC: none or point_to_plane (ICP)", "refine", "method",
-         choices=("none", "point_to_plane")),
+         choices=get_args(core_config.RefineMethod)),
     Spec("min_inliers", "Gate: minimum RANSAC inlier count", "gates", "min_inliers", (0, 100_000_000)),
     Spec("min_fitness", "Gate: minimum fitness (inliers / source points)", "gates", "min_fitness", (0.0, 1.0)),
     Spec("max_inlier_rmse", "Gate: maximum inlier RMSE (metres)", "gates", "max_inlier_rmse_factor", (1e-4, 100.0),
@@ -166,7 +166,7 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
          "max_consecutive_rejections", (1, 100_000)),
     Spec("tracking", "hybrid: ICP tracking every scan, the learned registration at start-up, on keyframe checks "
          "and on failure; learned: the learned registration on every scan", "odometry", "tracking",
-         choices=("hybrid", "learned")),
+         choices=get_args(core_config.TrackingMode)),
     Spec("tracking_voxel", "Hybrid: voxel of the tracked scan (metres; the local map uses half)", "odometry",
          "tracking_voxel", (0.01, 10.0)),
     Spec("keyframe_distance", "Hybrid: a new keyframe (and check) every this many metres", "odometry",

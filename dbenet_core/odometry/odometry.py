@@ -204,6 +204,7 @@ class Odometry:
         previous, elapsed = self.pose, self.motion.elapsed(stamp_s)
         motion = self._accept(result.pose, stamp_s)
         local, degenerate = self.blind.covariance(result, elapsed, self.motion.departure_per_second())
+        local = local + motion_floor(motion, self.odometry.step_sigma_fraction)
         warnings = [] if degenerate is None else [degenerate]
         if self._keyframe_due(stamp_s):
             keyframe = self.tracker.map.add(self.pose, prepared)
@@ -273,3 +274,11 @@ class Odometry:
             self.tracker.map.correct(outcome.correction, outcome.map_keyframe)
             self._check_warning = outcome.text
         self._keyframes.append(outcome.keyframe)
+
+
+def motion_floor(motion: np.ndarray, fraction: float) -> np.ndarray:
+    """6x6 diagonal covariance whose standard deviations are ``fraction`` of a step's translation
+    (m, each axis) and rotation (rad, each axis): what a tracked step's covariance gets at least,
+    as ICP's own is overconfident along weakly constrained directions."""
+    rotation_deg, translation = motion_magnitude(motion)
+    return np.diag([(fraction * translation) ** 2] * 3 + [(fraction * np.radians(rotation_deg)) ** 2] * 3)

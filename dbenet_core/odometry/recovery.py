@@ -36,6 +36,14 @@ class Recovered:
     refined: TrackResult | None = None
 
 
+def disagreement(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """6x6 outer product of the difference between two poses T_odom_sensor, as a small motion on
+    the left in odom (translation m, rotation vector rad): a covariance that covers it."""
+    rotation = Rotation.from_matrix(second[:3, :3] @ first[:3, :3].T).as_rotvec()
+    difference = np.concatenate([second[:3, 3] - first[:3, 3], rotation])
+    return np.outer(difference, difference)
+
+
 class Recovery:
     """The learned registration of ``config`` without jump gates; after a tracking failure also
     with the scan turned by each of ``yaws_deg`` about its z axis (learned descriptors are not
@@ -72,6 +80,8 @@ class Recovery:
                 refined = self.tracker.track(prepared, pose, poor_guess=True)
                 if refined.reason is None and self.beyond_tolerance(invert_transform(pose) @ refined.pose):
                     pose, covariance = refined.pose, refined.covariance
+                elif refined.reason is None:  # two estimates: the covariance covers their difference
+                    covariance = covariance + disagreement(pose, refined.pose)
                 elif refined.reason is not None and yaw:  # a turned scan's estimate must pass the tracker's checks too (ground-only scans fool it)
                     continue
                 return Recovered(pose, covariance, features, result, None, refined if refined.reason is None else None)

@@ -53,7 +53,7 @@ def track_scan(tracker: Tracker, prepared: np.ndarray, pose: np.ndarray, prior_p
         return Tracked(first)
     at_rest = _within(invert_transform(pose) @ prior_pose, tolerance)
     seeds = [] if first.reason is None or poor_guess else [(prior_pose, "the prior with a wider reach")]
-    if not at_rest:
+    if not at_rest and not poor_guess:  # after a gap, rest is no evidence: a self-similar place fits it too
         seeds.append((pose, "rest"))
     elif first.reason is None:
         seeds.append((pose @ scale_motion(invert_transform(pose) @ first.pose, 0.5), "halfway"))

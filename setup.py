@@ -13,7 +13,7 @@ setup(
     license="MIT",
     python_requires=">=3.10",
     packages=find_packages(include=["dbenet_core", "dbenet_core.*", "msg_tools", "msg_tools.*", "dbenet_ros", "dbenet_ros.*"]),
-    package_data={"dbenet_core": ["model/weights/*.safetensors", "model/weights/*.json", "kpconv/*.npy"]},
+    package_data={"dbenet_core": ["model/weights/*.safetensors", "model/weights/*.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -152,6 +152,20 @@ def _translation(offset: np.ndarray) -> np.ndarray:
     return make_transform(np.eye(3), offset)
 
 
+def warm_up(config: RegistrationConfig, seed: int = 0) -> float:
+    """Describe a synthetic cloud once (a floor and two walls, 20 voxels apart, in metres of the
+    preset's voxel) so that the first real cloud does not pay the first call's costs (model load,
+    allocations, kernel selection); returns the seconds it took."""
+    started = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    extent = 200.0 * config.voxel_size
+    floor = np.c_[rng.uniform(-extent, extent, (6000, 2)), np.full(6000, -0.1 * extent)]
+    wall = np.c_[rng.uniform(-extent, extent, 6000), np.full(6000, 0.5 * extent), rng.uniform(-0.1, 0.4, 6000) * extent]
+    side = wall[:, [1, 0, 2]] * [-1.0, 1.0, 1.0]
+    compute_features(np.concatenate([floor, wall, side]) + [0.3 * extent, 0.0, 0.0], config, "warm-up")
+    return time.perf_counter() - started
+
+
 def compute_features(points: np.ndarray, config: RegistrationConfig, role: str = "cloud") -> Features:
     """Preprocess (range crop, ``max_points`` seeded subsampling) and describe ``[N, 3]`` points
     (metres, own frame). Raises :class:`RegistrationError` when the input is unusable or fewer

@@ -46,9 +46,9 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from dbenet_core.errors import InputError
-from dbenet_core.features import descriptor_model, set_torch_threads
+from dbenet_core.features import set_torch_threads
 from dbenet_core.odometry import Odometry
-from dbenet_core.registration import register
+from dbenet_core.registration import register, warm_up
 from dbenet_ros.outputs import (
     ALIGNED_POINTS,
     CORRESPONDENCES,
@@ -231,8 +231,8 @@ class RegisterNode(Node):
         self.settings, self.config = self.parameters.node, self.parameters.registration
         # Process-wide and per thread once used: set before the worker thread makes its first torch call.
         set_torch_threads(self.config.descriptor.threads)
-        if self.config.descriptor.name == "dbenet":
-            descriptor_model(self.config)
+        # before the inputs exist: the first scan does not pay the first description's costs
+        self.get_logger().info(f"descriptor warmed up in {warm_up(self.config):.2f} s")
         self._slot: LatestSlot[tuple[Scan, Scan | None]] = LatestSlot()
         self._processed = 0
         self._messages_received = 0

@@ -70,7 +70,6 @@ from msg_tools.bags import BagError, BagWriter, MalformedCloud, ReadReport, coun
 OUTPUT_NAMES = ("bag", "trajectory_tum.txt", "trajectory_kitti.txt", "trajectory.png", "metrics.json")
 SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 NODE_SECTION = "dbenet_register"
-DEFAULT_MAX_REJECTIONS = OdometryConfig().max_consecutive_rejections
 
 
 class ReplayError(InputError):
@@ -161,7 +160,6 @@ def replay(
     config: RegistrationConfig,
     *,
     topic: str | None = None,
-    max_consecutive_rejections: int = DEFAULT_MAX_REJECTIONS,
     odometry: OdometryConfig | None = None,
     output_options: OutputOptions = OutputOptions(),
     ground_truth_poses: np.ndarray | None = None,
@@ -187,13 +185,13 @@ def replay(
     before each cloud), when the bag cannot be read further, and before a bug's exception propagates.
     Raises BagError / ReplayError / GroundTruthError on bad input found before the work.
 
-    ``odometry`` (default: :class:`OdometryConfig` with ``max_consecutive_rejections``) chooses the
-    tracking mode; each cloud goes through :class:`dbenet_ros.sequential.SequentialStep`, the node's
+    ``odometry`` (default: :class:`OdometryConfig`) chooses the tracking mode and the stream
+    rules; each cloud goes through :class:`dbenet_ros.sequential.SequentialStep`, the node's
     per-scan step, with the keyframe checks in line (deterministic). A stamp that does not advance
     is refused and counted.
     """
     bag, out_dir = Path(bag), Path(out_dir)
-    odometry = odometry or OdometryConfig(max_consecutive_rejections=max_consecutive_rejections)
+    odometry = odometry or OdometryConfig()
     check_out_dir(out_dir, overwrite)
     report = ReadReport()
     clouds = iter_pointclouds(bag, topic, start, end, every, on_error="report", report=report)

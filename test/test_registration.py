@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from dbenet_core.checkpoints import save_checkpoint
-from dbenet_core.config import GateConfig, RefineConfig, with_voxel_size
+from dbenet_core.config import DescriptorConfig, GateConfig, RefineConfig, preset, with_voxel_size
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_points
 from dbenet_core.model import ModelConfig, build_model
-from dbenet_core.registration import RegistrationError, compute_features, register, register_features
+from dbenet_core.registration import RegistrationError, compute_features, register, register_features, warm_up
 
 from terrain import VOXEL, fpfh_config, synthetic_terrain, KNOWN_MOTION, terrain_pair, terrain_features  # noqa: F401 (fixtures)
 
@@ -184,3 +184,9 @@ def test_a_repeated_structure_is_refused_as_ambiguous_and_a_unique_one_is_not(te
     assert "second_mode" in unique.timings
     unmeasured = fpfh_config(gates=GateConfig(max_ambiguity=math.inf))
     assert register_features(*terrain_features, unmeasured).ambiguity == 0.0, "inf: not measured"
+
+
+@pytest.mark.parametrize("name", ["indoor", "outdoor"])
+def test_warm_up_describes_its_synthetic_cloud_at_either_preset(name):
+    config = preset(name).replace(descriptor=DescriptorConfig(name="fpfh", threads=1))
+    assert warm_up(config) > 0.0

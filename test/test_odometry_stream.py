@@ -141,3 +141,16 @@ def test_the_prior_stays_rigid_whatever_motion_it_is_fed():
     prior = motion_model.prior(0.25, 0).motion
     assert np.abs(prior[:3, :3].T @ prior[:3, :3] - np.eye(3)).max() < 1e-12
     assert motion_magnitude(prior)[1] == pytest.approx(1.5, rel=1e-3), "extrapolated over 1.5 periods"
+
+
+def test_the_jump_gate_follows_the_observed_departures_and_widens_with_the_time_elapsed():
+    motion_model = MotionModel(OdometryConfig(max_correction=1.0, max_correction_deg=5.0, jump_sigmas=3.0))
+    assert motion_model.jump_gate(1.0) == (1.0, 5.0), "the floors before any departure was seen"
+    for yaw in (10.0, 20.0, 30.0):  # a hand's departures from the constant-velocity prior, one period each
+        motion_model.record(make_transform(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), [0.2, 0, 0]), 1.0)
+    rms_deg = np.sqrt((10.0**2 + 20.0**2 + 30.0**2) / 3.0)
+    translation_m, rotation_deg = motion_model.jump_gate(1.0)
+    assert rotation_deg == pytest.approx(3.0 * rms_deg) and translation_m == 1.0
+    assert motion_model.jump_gate(4.0) == pytest.approx((4.0, 4.0 * 3.0 * rms_deg)), "four periods: four times"
+    motion_model.record(make_transform(np.eye(3), [8.0, 0, 0]), 2.0)  # 8 m over two periods: 4 m a period
+    assert motion_model.jump_gate(1.0)[0] == pytest.approx(3.0 * np.sqrt((3 * 0.2**2 + 4.0**2) / 4.0))

@@ -132,3 +132,58 @@ def test_a_jump_to_an_alias_that_a_second_seed_does_not_confirm_is_refused(repea
     assert unguarded.reason is None and alias_error > 3.0, "ICP alone converges to the alias, healthy"
     tracked = track_scan(tracker, prepared, last, prior, (0.5, 5.0), (0.3, 1.0), poor_guess=False)
     assert tracked.result.reason is not None and "not confirmed from a second seed" in tracked.result.reason
+
+
+def test_a_degeneracy_names_its_directions_with_a_canonical_sign():
+    from dbenet_core.degeneracy import Degeneracy
+
+    degeneracy = Degeneracy(np.array([[-1.0, 0.0, 0.0]]), np.array([[0.0, 0.6, -0.8]]), np.eye(3), np.eye(3))
+    assert degeneracy.describe() == "translation along (1.00, -0.00, -0.00); rotation along (-0.00, -0.60, 0.80)"
+    assert Degeneracy(np.zeros((0, 3)), np.zeros((0, 3)), np.eye(3), np.eye(3)).describe() == "none"
+
+
+def _tracked_with(degeneracy, local: np.ndarray):
+    from dbenet_core.tracking import TrackResult
+
+    return TrackResult(np.eye(4), None, 1.0, 0.01, 100, 100, local, 1.0, np.zeros((0, 3)), 3, degeneracy)
+
+
+def test_blind_travel_variances_sum_to_sigma_v_t_plus_a_t_squared_over_2_along_the_unconstrained_directions():
+    from dbenet_core.degeneracy import Degeneracy
+    from dbenet_core.odometry.blind import BlindTravel
+
+    config = OdometryConfig(blind_speed=10.0, blind_turn_rate_deg=90.0, blind_acceleration=1.0,
+                            blind_angular_acceleration_deg=10.0)
+    local = np.diag([1e-4, 2e-4, 3e-4, 1e-6, 2e-6, 3e-6])
+    constrained = _tracked_with(Degeneracy(np.zeros((0, 3)), np.zeros((0, 3)), np.eye(3), np.eye(3)), local)
+    along_x = _tracked_with(Degeneracy(np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]),
+                                       np.diag([0.0, 1.0, 1.0]), np.diag([1.0, 1.0, 0.0])), local)
+    blind = BlindTravel(config)
+    covariance, warning = blind.covariance(constrained, 0.1, (0.5, 2.0))
+    assert np.array_equal(covariance, local) and warning is None
+    steps = [blind.covariance(along_x, 0.1, (0.5, 2.0)) for _ in range(3)]  # motion observed: 0.5 m/s, 2 deg/s
+    t = 0.3
+    assert sum(c[0, 0] for c, _ in steps) == pytest.approx((0.5 * t + 1.0 * t**2 / 2) ** 2)
+    assert sum(c[5, 5] for c, _ in steps) == pytest.approx(np.radians(2.0 * t + 10.0 * t**2 / 2) ** 2)
+    assert all(c[1, 1] == local[1, 1] and c[3, 3] == local[3, 3] for c, _ in steps), "constrained axes keep theirs"
+    assert "translation along (1.00, 0.00, 0.00)" in steps[-1][1] and "after 0.3 s blind" in steps[-1][1]
+    blind.covariance(constrained, 0.1, (0.5, 2.0))  # constrained again: the next blind stretch starts at t = 0
+    restarted, _ = blind.covariance(along_x, 0.2, (0.5, 2.0))
+    assert restarted[0, 0] == pytest.approx((0.5 * 0.2 + 0.02) ** 2)
+    blind.forget()  # a new segment that never observed the motion: the assumed blind speed and turn rate
+    unobserved, _ = blind.covariance(along_x, None, (0.5, 2.0))  # no stamps: a scan counts 0.1 s
+    assert unobserved[0, 0] == pytest.approx((10.0 * 0.1 + 0.005) ** 2)
+    assert unobserved[5, 5] == pytest.approx(np.radians(90.0 * 0.1 + 0.05) ** 2)
+
+
+def test_the_adaptive_threshold_is_the_rms_of_the_model_deviations_above_min_motion():
+    from dbenet_core.tracking import AdaptiveThreshold
+
+    threshold = AdaptiveThreshold(initial=2.0, min_motion=0.1, max_range=50.0)
+    assert threshold.sigma == 2.0
+    threshold.update(offset(0.05))  # below min_motion: ignored
+    assert threshold.sigma == 2.0
+    threshold.update(offset(0.3))
+    threshold.update(offset(0.0, 0.0, 1.0))  # 1 deg measured as its arc at 50 m
+    arc = 2.0 * 50.0 * np.sin(np.radians(1.0) / 2.0)
+    assert threshold.sigma == pytest.approx(np.sqrt((0.3**2 + arc**2) / 2.0))

@@ -9,11 +9,14 @@ missing training stack never breaks ``dbenet register``.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import dataclasses
 import json
+import os
 import sys
 from importlib import import_module
-from typing import TYPE_CHECKING, Callable, Sequence, get_args
+from typing import TYPE_CHECKING, Callable, Iterator, Sequence, get_args
 
 import numpy as np
 
@@ -199,18 +202,54 @@ def _register(args: argparse.Namespace) -> int:
     from dbenet_core.registration import register, validate_points
 
     out = None if args.out is None else check_output_ply(args.out)
-    source, target = read_points(args.source), read_points(args.target)
-    choice = choose_preset(validate_points(source, "source"), validate_points(target, "target")) if args.preset == "auto" else None
-    config = config_from_args(args, choice)
-    for role, points in (("source", source), ("target", target)):
-        check_voxel_size(role, points, config.voxel.voxel_size)
-    result = register(source, target, config)
+    with stdout_to_stderr(args.json):
+        source, target = read_points(args.source), read_points(args.target)
+        choice = choose_preset(validate_points(source, "source"), validate_points(target, "target")) if args.preset == "auto" else None
+        config = config_from_args(args, choice)
+        for role, points in (("source", source), ("target", target)):
+            check_voxel_size(role, points, config.voxel.voxel_size)
+        result = register(source, target, config)
     chosen = {"preset": choice.name if choice else args.preset, "preset_choice": dataclasses.asdict(choice) if choice else None}
     text = format_result(result, choice.describe() if choice else args.preset)
     print(json.dumps({**chosen, **result.to_dict()}) if args.json else text, flush=True)
     if out is not None:
-        write_points(out, transform_points(source, result.transformation))
+        with stdout_to_stderr(args.json):
+            write_points(out, transform_points(source, result.transformation))
     return EXIT_ACCEPTED if result.accepted else EXIT_REJECTED
+
+
+@contextlib.contextmanager
+def stdout_to_stderr(active: bool = True) -> Iterator[None]:
+    """While ``active``, whatever is written to standard output goes to standard error: Python's
+    ``sys.stdout`` and file descriptor 1, where Open3D's C++ log writes its warnings, so that
+    ``--json`` prints nothing but the JSON on stdout."""
+    if not active:
+        yield
+        return
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no file descriptor 1 (closed stdout): nothing to redirect there
+        saved = None
+    else:
+        os.dup2(2, 1)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        sys.stdout.flush()
+        _flush_c_stdio()
+        if saved is not None:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+def _flush_c_stdio() -> None:
+    """Flush the C library's stdio buffers (what C++ code wrote but did not flush yet)."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):  # no C library to load by that name on this platform
+        pass
 
 
 class ArgumentError(InputError):

@@ -180,3 +180,30 @@ def test_register_chooses_the_preset_from_the_clouds_and_says_so(shared_data, ca
     assert main(["register", str(shared_data / source), str(shared_data / target), "--descriptor", "fpfh",
                  "--preset", "outdoor"]) == 0
     assert capsys.readouterr().out.startswith("accepted\npreset outdoor\nT_target_source")
+
+
+def test_register_json_prints_only_json_on_stdout_when_open3d_warns(tmp_path, good_cloud):
+    """Open3D's C++ log writes to file descriptor 1: with --json its warnings (here one from an
+    empty KD-tree, during the registration and while writing --out) go to stderr, stdout parses whole."""
+    script = (
+        "import sys, open3d as o3d\n"
+        "import dbenet_core.io as io, dbenet_core.registration as registration\n"
+        "def warning_first(function):\n"
+        "    def call(*args, **kwargs):\n"
+        "        o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud())  # [Open3D WARNING] ... Failed due to no data.\n"
+        "        print('a Python print')\n"
+        "        return function(*args, **kwargs)\n"
+        "    return call\n"
+        "registration.register, io.write_points = warning_first(registration.register), warning_first(io.write_points)\n"
+        "from dbenet_core.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    completed = subprocess.run(
+        [sys.executable, "-c", script, "register", str(good_cloud), str(good_cloud), "--descriptor", "fpfh",
+         "--voxel", "0.05", "--preset", "indoor", "--json", "--out", str(tmp_path / "aligned.ply")],
+        cwd=REPOSITORY, capture_output=True, text=True, timeout=120,
+    )
+    assert completed.returncode == 0, completed.stderr
+    assert json.loads(completed.stdout)["accepted"] is True, completed.stdout
+    assert completed.stderr.count("Failed due to no data") == 2 and completed.stderr.count("a Python print") == 2
+    assert (tmp_path / "aligned.ply").is_file()

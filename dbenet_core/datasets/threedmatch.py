@@ -123,5 +123,5 @@ class ThreeDMatchTest:
         raise ThreeDMatchError(f"fragment cloud_bin_{index} of scene {scene} not found under {self.root}")
 
     def fragment(self, scene: str, index: int) -> np.ndarray:
-        """``[N, 3]`` float32 points of fragment ``index`` of ``scene`` (metres, fragment frame)."""
+        """``[N, 3]`` float64 points of fragment ``index`` of ``scene`` (metres, fragment frame)."""
         return read_points(self.fragment_path(scene, index))

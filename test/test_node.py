@@ -530,3 +530,5 @@ def test_sigterm_stops_in_order_the_frame_in_progress_is_published(context, driv
     assert code == 0 and outcome["published"], output
     assert "ERROR" not in output and "stopped" in output, output
     assert level_of(probe.status_for(second)) == 0, probe.status_for(second).message
+
+pytestmark = pytest.mark.ros  # rclpy over DDS or a colcon build: `pytest -m "not ros"` leaves these out

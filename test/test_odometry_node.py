@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import time
 
+import pytest
+
 from test_node import FAST, context, drive, level_of, running, stamp_of, values_of  # noqa: F401 - fixtures
 
 # Keyframes every 2 m and a tolerance of 0: every check that measures any disagreement corrects.
@@ -29,3 +31,5 @@ def test_hybrid_node_tracks_every_scan_and_warns_when_a_check_disagrees(context,
     warned = [status for status in statuses if "check disagreed" in status.message]
     assert warned and all(level_of(status) == 1 for status in warned), [s.message for s in statuses]
     assert "check disagreed" in values_of(statuses[-1])["last_check"]
+
+pytestmark = pytest.mark.ros  # rclpy over DDS or a colcon build: `pytest -m "not ros"` leaves these out

@@ -71,3 +71,5 @@ def test_installed_dbenet_cli_runs(colcon_workspace: Path) -> None:
     proc = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "register" in proc.stdout
+
+pytestmark = pytest.mark.ros  # rclpy over DDS or a colcon build: `pytest -m "not ros"` leaves these out

@@ -153,3 +153,5 @@ def test_a_bag_paced_by_diagnostics_drives_the_register_node_process(drive_bag, 
     assert indices == list(range(NUM_SCANS)), "paced by the node's diagnostics, no scan is dropped"
     estimate = np.array([pose_msg_to_matrix(m.pose.pose) for m in odometry])
     assert absolute_trajectory_error(estimate, truth[indices]).rmse < 0.005  # measured 1.6 mm (2026-12-17)
+
+pytestmark = pytest.mark.ros  # rclpy over DDS or a colcon build: `pytest -m "not ros"` leaves these out

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import time
 
+import pytest
+
 os.environ.setdefault("ROS_DOMAIN_ID", "41")
 
 import rclpy  # noqa: E402
@@ -31,3 +33,5 @@ def test_publisher_and_subscriber_exchange_a_message() -> None:
         node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+pytestmark = pytest.mark.ros  # rclpy over DDS or a colcon build: `pytest -m "not ros"` leaves these out

@@ -14,9 +14,14 @@ from typing import Any
 import numpy as np
 
 from dbenet_core.config import OdometryConfig, RegistrationConfig
+from dbenet_core.errors import DbenetError, InputError
 from dbenet_core.odometry import Odometry, OdometryStep
 from dbenet_ros.outputs import OutputBuilder, OutputOptions, step_status, step_values
 from msg_tools.messages import Flavour
+
+
+class OdometryStateError(DbenetError):
+    """The odometry's own state (not the input) produced an output that cannot be published."""
 
 
 @dataclass
@@ -64,9 +69,16 @@ class SequentialStep:
     def process(self, points: np.ndarray, stamp_ns: int, frame_id: str,
                 times: np.ndarray | None = None) -> ScanReport:
         """Register ``[N, 3]`` points (metres, ``frame_id``) stamped ``stamp_ns`` (per-point
-        ``times`` in seconds when the cloud has them). Raises the InputError family on an unusable cloud."""
+        ``times`` in seconds when the cloud has them). Raises the InputError family on an unusable
+        cloud, :class:`OdometryStateError` (after re-initialising) when the odometry's own pose
+        cannot be published."""
         step = self.odometry.register_frame(points, stamp_ns * 1e-9, frame_id, times)
-        messages = self.outputs.odometry_step(step, points, stamp_ns, frame_id)
+        try:
+            messages = self.outputs.odometry_step(step, points, stamp_ns, frame_id)
+        except InputError as err:  # the odometry's own output, not the input: never "input refused"
+            self.odometry.reinitialize()
+            raise OdometryStateError(f"the odometry's own pose could not be published ({err}); "
+                                     "re-initialised from the next scan") from err
         level, text = step_status(step, self.odometry.odometry.max_consecutive_rejections)
         values = {**report_values(step), "refused_stamps": self.odometry.refused_stamps}
         return ScanReport(step, messages, level, text, values)

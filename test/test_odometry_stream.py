@@ -154,3 +154,28 @@ def test_the_jump_gate_follows_the_observed_departures_and_widens_with_the_time_
     assert motion_model.jump_gate(4.0) == pytest.approx((4.0, 4.0 * 3.0 * rms_deg)), "four periods: four times"
     motion_model.record(make_transform(np.eye(3), [8.0, 0, 0]), 2.0)  # 8 m over two periods: 4 m a period
     assert motion_model.jump_gate(1.0)[0] == pytest.approx(3.0 * np.sqrt((3 * 0.2**2 + 4.0**2) / 4.0))
+
+
+def test_an_unpublishable_pose_of_the_odometry_is_its_own_error_not_input_refused_and_it_reinitialises(rates):
+    from rosbags.typesys import Stores, get_typestore
+
+    from dbenet_core.errors import InputError
+    from dbenet_ros.outputs import OutputBuilder, OutputOptions
+    from dbenet_ros.sequential import OdometryStateError, SequentialStep
+
+    class Drifting(Odometry):
+        """Issue 27's state bug: the published rotation has left SO(3)."""
+
+        def register_frame(self, *args, **kwargs):
+            step = super().register_frame(*args, **kwargs)
+            step.pose = step.pose.copy()
+            step.pose[:3, :3] *= 1.01
+            return step
+
+    scans, stamps, _ = rates[10.0]
+    odometry = Drifting(fpfh_outdoor(), OdometryConfig())
+    sequential = SequentialStep(odometry, OutputBuilder(OutputOptions(), get_typestore(Stores.ROS2_JAZZY)))
+    with pytest.raises(OdometryStateError, match="own pose could not be published") as raised:
+        sequential.process(scans[0], int(stamps[0] * 1e9), "lidar")
+    assert not isinstance(raised.value, InputError), "the input was fine: not 'input refused'"
+    assert Odometry.register_frame(odometry, scans[1], float(stamps[1]), "lidar").reinitialized

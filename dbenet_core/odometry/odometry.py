@@ -77,6 +77,11 @@ class Odometry:
         self._start_segment()
         self._segments = 0
 
+    def reinitialize(self) -> None:
+        """Start a new segment from the next scan; the pose continues from the last one (on SE(3))."""
+        self.pose = project_se3(self.pose)
+        self._start_segment()
+
     def close(self) -> None:
         """Stop the check worker (waits for a check in flight)."""
         self.checks.close()

@@ -20,6 +20,7 @@ from types import TracebackType
 from typing import Any
 
 import apsw
+import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag1 import ReaderError as Rosbag1ReaderError
@@ -29,6 +30,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys.base import TypesysError
 
 from dbenet_core.errors import InputError
+from msg_tools.bag_finish import name_storage_file, write_chunk_crcs
 from msg_tools.bag_recovery import BagDamageError, ReadReport, RecoveryReader, storage_files
 from msg_tools.messages import jazzy_typestore, stamp_ns_of
 from msg_tools.pointcloud2 import DecodedCloud, PointCloud2Error, decode_pointcloud2
@@ -267,7 +269,10 @@ class BagWriter:
 
     Use as a context manager. A topic's connection is created on its first write from the
     message's ``__msgtype__``; topics named in ``transient_local_topics`` (default /tf_static) are
-    offered with transient-local durability so that a replay latches them.
+    offered with transient-local durability so that a replay latches them. The finished bag is as
+    ros2 bag writes it (:mod:`msg_tools.bag_finish`): an mcap file has chunk CRCs, and the storage
+    file is named ``NAME_0.mcap`` / ``NAME_0.db3``, NAME being ``name`` (default: the folder's name;
+    a bag written under a temporary name passes its final one).
     """
 
     def __init__(
@@ -275,11 +280,13 @@ class BagWriter:
         path: Path | str,
         storage: str = "mcap",
         transient_local_topics: Iterable[str] = ("/tf_static",),
+        name: str | None = None,
     ) -> None:
         if storage not in STORAGE_PLUGINS:
             raise BagError(f"unknown storage {storage!r}; use one of {sorted(STORAGE_PLUGINS)}")
         self.path = Path(path)
         self.storage = storage
+        self.name = self.path.name if name is None else name
         self.typestore = jazzy_typestore()
         self._transient_local_topics = frozenset(transient_local_topics)
         self._writer: Writer | None = None
@@ -306,7 +313,10 @@ class BagWriter:
         if writer is not None:
             try:
                 writer.close()
-            except (WriterError, OSError) as err:
+                stored = name_storage_file(self.path, self.name)
+                if self.storage == "mcap":
+                    write_chunk_crcs(stored)
+            except (WriterError, OSError, ValueError, KeyError, yaml.YAMLError) as err:
                 raise BagError(f"cannot finish bag {self.path}: {err}") from err
 
     def write(self, topic: str, msg: Any, stamp_ns: int) -> None:

@@ -11,7 +11,8 @@ Topics (all stamps = sequence start time + times.txt, header stamp = bag time):
   velodyne frame of the first scan;
 - ``/tf_static`` velo_link -> cam0 (inv(Tr)), offered transient-local, once at the first stamp.
 
-The bag is written as ``.NAME.partial`` beside OUTPUT_BAG and renamed at the end: a scan that
+The bag is written as ``.NAME.partial`` beside OUTPUT_BAG and renamed at the end (its storage file
+named as rosbag2 names it, ``NAME_0.mcap`` / ``NAME_0.db3``, mcap chunks with CRCs): a scan that
 cannot be read (a .bin whose size is not a whole number of points) stops the conversion with exit
 status 2 and leaves nothing behind. A 0-byte .bin (a scan the logger never wrote) is skipped, with
 its pose, a warning and a count in the summary line. A .bin cut at a whole point cannot be told
@@ -69,18 +70,19 @@ def convert(
     partial = output_bag.with_name(f".{output_bag.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
     try:
-        conversion = _write(sequence, partial, storage, start_time_s)
+        conversion = _write(sequence, partial, output_bag.name, storage, start_time_s)
         partial.rename(output_bag)
     finally:
         shutil.rmtree(partial, ignore_errors=True)
     return conversion
 
 
-def _write(sequence: KittiSequence, output_bag: Path, storage: str, start_time_s: float) -> Conversion:
+def _write(sequence: KittiSequence, output_bag: Path, name: str, storage: str, start_time_s: float
+           ) -> Conversion:
     stamps_ns = np.round((start_time_s + sequence.times) * NANOSECONDS_PER_SECOND).astype(np.int64)
     poses_velo = sequence.poses_velo
     empty = []
-    with BagWriter(output_bag, storage=storage) as bag:
+    with BagWriter(output_bag, storage=storage, name=name) as bag:
         store = bag.typestore
         calibration = transform_stamped(
             np.linalg.inv(sequence.Tr),

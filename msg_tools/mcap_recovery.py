@@ -3,13 +3,16 @@
 Record layout (mcap spec): magic, then records of op (1 byte), length (uint64 LE) and body; the
 data section holds schemas, channels, messages and chunks (whose records may be compressed), each
 chunk followed by one message index per channel ((log time, offset in the chunk's records) pairs);
-a summary section with chunk indexes, the footer and the magic close a finished file.
+a summary section with chunk indexes, the footer and the magic close a finished file. A chunk
+whose records do not match its CRC (when it has one, non-zero) is damaged where it cannot be told:
+none of its messages is read, its message index counts them lost.
 """
 
 from __future__ import annotations
 
 import mmap
 import struct
+from binascii import crc32
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import suppress
@@ -120,7 +123,7 @@ class McapFile:
         """(channel id, log time, CDR payload) of each intact message of ``wanted`` (None: all);
         schemas and channels are learnt on the way; what is skipped goes to ``findings``."""
         data, position, end = self._data, 8, len(self._data)
-        damaged_chunk: tuple[memoryview, int] | None = None  # records of a damaged chunk, damage offset in them
+        damaged_chunk: tuple[memoryview, int | None] | None = None  # a damaged chunk's records, damage offset (None: all)
         while position < end:
             try:
                 for op, body, body_end in _records(data, position, end):
@@ -158,8 +161,8 @@ class McapFile:
     def _chunk(self, body: memoryview, offset: int, wanted: set[int] | None, findings: list[str], cut: bool = False
                ) -> Iterator[tuple[int, int, memoryview]]:
         """The messages of one chunk record (at file ``offset``; ``cut``: the file ends inside it);
-        returns (records, damage offset in them) when its inside is damaged, for the message index
-        that follows, else None."""
+        returns (records, damage offset in them, None for a checksum mismatch) when its inside is
+        damaged, for the message index that follows, else None."""
         compression = _string(body, 28)
         at = 32 + len(compression.encode())
         size, records = _u64(body, 16), body[at + 8 : at + 8 + _u64(body, at)]
@@ -170,6 +173,11 @@ class McapFile:
                 findings.append(f"{self.path.name}: chunk at offset {offset} cannot be decompressed "
                                 f"({type(error).__name__}: {error}); skipped")
                 return None
+        crc = struct.unpack_from("<I", body, 24)[0]
+        if crc and not cut and crc32(records) != crc:
+            findings.append(f"{self.path.name}: chunk at offset {offset}: checksum mismatch (its records are "
+                            "damaged); its messages skipped, counted lost by its message index")
+            return records, None
         try:
             for op, inner, inner_end in _records(records, 0, len(records)):
                 yield from self._record(op, records[inner:inner_end], wanted)
@@ -180,12 +188,16 @@ class McapFile:
             return records, damage.offset
         return None
 
-    def _indexed_after_damage(self, index: memoryview, records: memoryview, damage: int, wanted: set[int] | None
-                              ) -> Iterator[tuple[int, int, memoryview]]:
+    def _indexed_after_damage(self, index: memoryview, records: memoryview, damage: int | None,
+                              wanted: set[int] | None) -> Iterator[tuple[int, int, memoryview]]:
         """Messages of a damaged chunk at or after the damage, located one by one by a message index
-        record (channel id, then (log time, offset) pairs); the ones that do not parse are lost."""
+        record (channel id, then (log time, offset) pairs); the ones that do not parse are lost, and
+        all of them where the damage is not located (``damage`` None: a checksum mismatch)."""
         channel = _u16(index, 0)
         if wanted is not None and channel not in wanted:
+            return
+        if damage is None:
+            self.lost[channel] += len(range(6, len(index) - 15, 16))
             return
         for entry in range(6, len(index) - 15, 16):
             at = _u64(index, entry + 8)

@@ -187,3 +187,13 @@ def test_the_adaptive_threshold_is_the_rms_of_the_model_deviations_above_min_mot
     threshold.update(offset(0.0, 0.0, 1.0))  # 1 deg measured as its arc at 50 m
     arc = 2.0 * 50.0 * np.sin(np.radians(1.0) / 2.0)
     assert threshold.sigma == pytest.approx(np.sqrt((0.3**2 + arc**2) / 2.0))
+
+
+def test_inside_a_sphere_no_rotation_is_constrained_and_tracking_fails():
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(40_000, 3))
+    sphere = 10.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)  # every normal through the sensor
+    tracker = mapped_tracker(sphere[:20_000])
+    result = tracker.track(tracker.prepare(sphere[20_000:], None, np.eye(4)), offset(0.2))
+    assert len(result.degeneracy.rotation) == 3 and len(result.degeneracy.translation) == 0
+    assert result.reason is not None and "degenerate in every direction" in result.reason, result.reason

@@ -149,6 +149,10 @@ def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> 
     if missing or unexpected or mismatched:
         raise CheckpointError(f"{weights_path} does not fit its configuration: missing {missing}, "
                               f"unexpected {unexpected}, mismatched shapes {sorted(mismatched)}")
+    non_finite = sorted(k for k, t in tensors.items() if t.is_floating_point() and not torch.isfinite(t).all())
+    if non_finite:
+        raise CheckpointError(f"{weights_path} holds NaN or infinite values in {len(non_finite)} tensor(s): "
+                              f"{', '.join(non_finite[:5])}{', ...' if len(non_finite) > 5 else ''}")
     model.load_state_dict({k: t.to(expected[k].dtype) for k, t in tensors.items()})
     return model.to(device).eval()
 

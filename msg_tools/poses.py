@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from dbenet_core.errors import DbenetError
 from dbenet_core.geometry import rotation_to_quaternion
 from msg_tools.messages import (
     Flavour,
@@ -43,8 +44,10 @@ __all__ = [
 RIGIDITY_TOLERANCE = 1e-4
 
 
-class Tf2MsgsUnavailableError(ImportError):
-    """tf2_msgs cannot be imported, so no rclpy TFMessage can be built."""
+class Tf2MsgsUnavailableError(DbenetError, ImportError):
+    """tf2_msgs cannot be imported, so no rclpy TFMessage can be built: a missing optional dependency,
+    not bad input, so a :class:`DbenetError` but no ``InputError`` (and still an ``ImportError``, which
+    is what the ROS node catches when it probes for tf2_msgs)."""
 
 
 def _finite_array(values: Any, shape: tuple[int, ...], what: str) -> np.ndarray:

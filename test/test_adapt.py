@@ -145,3 +145,77 @@ def test_trajectory_failing_its_checks(tmp_path, drive, capsys):
     bag = write_bag(tmp_path / "drive", drive.scans)
     error = _refused(tmp_path, bag, "--poses", str(poses), capsys=capsys)
     assert "fails its checks almost everywhere" in error and "candidate pairs survived" in error
+
+
+def test_no_progress_silences_every_bar(tmp_path, drive, capsys):
+    """``--no-progress`` reaches the bag reader, the pseudo poses and the pair checks."""
+    bag = write_bag(tmp_path / "parked", [drive.scans[0]] * 10)
+    error = _refused(tmp_path, bag, capsys=capsys)
+    assert "read bag" not in error and "pseudo poses" not in error
+    wrong = drive.poses.copy()
+    wrong[:, :3, 3] *= 1.5
+    poses = tmp_path / "poses.txt"
+    np.savetxt(poses, wrong[:, :3, :].reshape(len(wrong), 12))
+    error = _refused(tmp_path, write_bag(tmp_path / "drive", drive.scans), "--poses", str(poses), capsys=capsys)
+    assert "check pairs" not in error and len(error.strip().splitlines()) == 1
+
+
+def test_sigterm_prints_one_line_and_keeps_the_work_folder(tmp_path, monkeypatch, capsys):
+    import os
+    import signal
+    import time
+
+    from dbenet_core.training import adapt as adapt_module
+
+    def terminated(config):
+        work = adapt_module._work_dir(Path(config.out))
+        work.mkdir(parents=True)
+        (work / "pseudo_poses.json").write_text("{}")
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+        raise AssertionError("SIGTERM did not stop the run")
+
+    class Unhandled(Exception):
+        pass
+
+    def handler(*_):
+        raise Unhandled("dbenet adapt left SIGTERM to the caller's handler")
+
+    monkeypatch.setattr(adapt_module, "adapt", terminated)
+    previous = signal.signal(signal.SIGTERM, handler)  # instead of the default, which would end pytest
+    try:
+        code = dbenet(["adapt", str(tmp_path / "bag"), "--out", str(tmp_path / "out"), "--no-progress"])
+    finally:
+        restored = signal.signal(signal.SIGTERM, previous)
+    error = capsys.readouterr().err.strip()
+    assert code == adapt_module.EXIT_TERMINATED and len(error.splitlines()) == 1
+    assert "stopped" in error and ".out.adapt-work" in error and "--resume" in error
+    assert restored is handler
+
+
+def test_pseudo_poses_are_reused_on_resume_only_under_the_same_key(tmp_path, monkeypatch):
+    from dbenet_core.training import adapt as adapt_module
+    from dbenet_core.training.adapt import AdaptConfig
+    from dbenet_core.training.pseudo_poses import CheckedPair, PairSummary, PseudoTrajectory
+
+    calls = []
+    trajectory = PseudoTrajectory(np.arange(3), np.stack([np.eye(4)] * 3), np.zeros(3, dtype=int), "given")
+    pairs = [CheckedPair(0, 2, np.eye(4), 3.0, 0.5, False), CheckedPair(1, 2, np.eye(4), 2.0, 0.6, True)]
+    summary = PairSummary(candidates=4, rejected_registration=2, training=1, held_out=1, rejections={"ransac": 2})
+    monkeypatch.setattr(adapt_module, "_trajectory", lambda *args: calls.append("trajectory") or trajectory)
+    monkeypatch.setattr(adapt_module, "_checked_pairs", lambda *args: calls.append("pairs") or (pairs, summary))
+    work = tmp_path / "work"
+    work.mkdir()
+
+    def run(resume: bool, key: str):
+        config = AdaptConfig(bag=tmp_path / "bag", out=tmp_path / "out", resume=resume)
+        return adapt_module.pseudo_ground_truth(config, work, None, np.zeros(3, dtype=bool), None, "outdoor", key)
+
+    run(False, "a")
+    assert calls == ["trajectory", "pairs"]
+    again_trajectory, again_pairs, again_summary = run(True, "a")
+    assert calls == ["trajectory", "pairs"] and again_summary == summary
+    assert np.array_equal(again_trajectory.poses, trajectory.poses) and again_trajectory.source == "given"
+    assert [(p.source, p.target, p.held_out) for p in again_pairs] == [(0, 2, False), (1, 2, True)]
+    run(True, "another bag or config")
+    assert calls == ["trajectory", "pairs"] * 2

@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
 from dbenet_core import checkpoints
+from dbenet_core.cli import main as dbenet
 from dbenet_core.checkpoints import CheckpointError, import_checkpoint, load_model, save_checkpoint
 from dbenet_core.model import ModelConfig, build_model, prepare_batch
 
@@ -259,3 +262,47 @@ def test_a_narrower_network_travels_in_its_json_and_is_not_confused_with_the_def
     meta.write_text(json.dumps(record))
     with pytest.raises(CheckpointError, match="mismatched shapes"):
         load_model(weights)
+
+
+def tiny_fcgf() -> torch.nn.Module:
+    """The smallest network a checkpoint can hold: FCGF layout at a tenth of the width."""
+    torch.manual_seed(0)
+    return build_model(dataclasses.replace(config("fcgf"), sfcn_width=0.1))
+
+
+@pytest.mark.parametrize("edit, field", [({"sfcn_width": 1e6}, "sfcn_width"),
+                                         ({"neighbor_limits": [1e9, 36, 36, 37]}, "neighbor_limits")])
+def test_oversized_model_json_is_refused_before_building(tmp_path, monkeypatch, edit, field):
+    """A sidecar JSON asking for a network of 8-16 GB is refused by its configuration's bounds,
+    before any layer is built, and ``dbenet register --model`` exits 2 with one line."""
+    weights, meta = save_checkpoint(tiny_fcgf(), tmp_path / "tiny")
+    record = json.loads(meta.read_text())
+    record["config"].update(edit)
+    meta.write_text(json.dumps(record))
+    built = []
+    monkeypatch.setattr(checkpoints, "build_model", lambda *args: built.append(args))
+    with pytest.raises(CheckpointError, match=field):
+        load_model(weights)
+    assert not built
+    monkeypatch.undo()
+    cloud_path = tmp_path / "cloud.npy"
+    rng = np.random.default_rng(0)
+    np.save(cloud_path, rng.uniform(0.0, 2.0, size=(3000, 3)))
+    result = subprocess.run([sys.executable, "-m", "dbenet_core.cli", "register", str(cloud_path), str(cloud_path),
+                             "--model", str(weights), "--preset", "indoor"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and field in result.stderr
+
+
+def test_non_finite_weights_are_refused_by_name(tmp_path, capsys):
+    model = tiny_fcgf()
+    with torch.no_grad():
+        model.state_dict()["conv1.weight"].view(-1)[3] = float("nan")
+    weights, _ = save_checkpoint(model, tmp_path / "nan")
+    with pytest.raises(CheckpointError, match=r"NaN.*conv1\.weight$"):
+        load_model(weights)
+    cloud_path = tmp_path / "cloud.npy"
+    np.save(cloud_path, np.random.default_rng(0).uniform(0.0, 2.0, size=(3000, 3)))
+    code = dbenet(["register", str(cloud_path), str(cloud_path), "--model", str(weights), "--preset", "indoor"])
+    error = capsys.readouterr().err.strip()
+    assert code == 2 and len(error.splitlines()) == 1 and "conv1.weight" in error

@@ -86,7 +86,7 @@ def test_multiscale_fpfh_is_pose_invariant_at_the_base_radius_and_close_above_it
 def test_model_head_configuration_is_validated():
     with pytest.raises(ModelConfigError, match="differ in length"):
         ModelConfig(fpfh_head_radius_factors=[5.0], fpfh_head_max_nn=[])
-    with pytest.raises(ModelConfigError, match="positive"):
+    with pytest.raises(ModelConfigError, match=r"fpfh_head_radius_factors must be a number in \(0, 100\]"):
         ModelConfig(fpfh_head_radius_factors=[-5.0], fpfh_head_max_nn=[100])
     assert not ModelConfig().has_fpfh_head and build_model(ModelConfig()).fpfh_head is None
 
@@ -176,7 +176,7 @@ def test_train_head_command_writes_the_model_with_its_head_and_refuses_bad_input
     assert cli_main(["train-head", "--root", str(tiny_rooms), "--out", str(out), "--fpfh-weight", "1.0"]) == 2
     assert "--fpfh-weight" in capsys.readouterr().err
     assert cli_main(["train-head", "--root", str(tiny_rooms), "--out", str(out), "--hidden", "0"]) == 2
-    assert "fpfh head sizes must be positive" in capsys.readouterr().err
+    assert "fpfh_head_hidden must be an integer in [1, 4096], got 0" in capsys.readouterr().err
 
 
 def test_a_model_with_a_head_describes_sparse_and_flat_clouds_without_failing(tmp_path):

@@ -270,3 +270,12 @@ def test_pairer_resets_when_time_goes_back() -> None:
     assert pairer.push_target(5_000_000_000, "t") is None
     with pytest.raises(MessageError, match="slop_s"):
         ApproxTimePairer(slop_s=-1.0)
+
+
+def test_tf2_msgs_unavailable_is_in_the_error_family() -> None:
+    """A missing optional dependency, not bad input: a DbenetError (and still an ImportError, which
+    the ROS node catches), but no InputError."""
+    from dbenet_core.errors import DbenetError, InputError
+
+    assert issubclass(Tf2MsgsUnavailableError, DbenetError) and issubclass(Tf2MsgsUnavailableError, ImportError)
+    assert not issubclass(Tf2MsgsUnavailableError, InputError)

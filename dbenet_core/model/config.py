@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -22,17 +23,48 @@ class ModelConfigError(InputError):
     """A model configuration that cannot describe a network (bad variant, sizes or limits)."""
 
 
+# Upper bounds of every size a configuration (a checkpoint's JSON) may ask for: far above any real
+# model (the shipped ones: widths 1, channels <= 256, neighbour limits <= 37, conv1 kernel 5, FPFH
+# radii 20 voxels with 100 neighbours), so that a corrupt or hostile file is refused before a network
+# of gigabytes is allocated.
+MAX_WIDTH = 8.0
+MAX_CHANNELS = 4096
+MAX_IN_CHANNELS = 64
+MAX_FEEDFORWARD_MULT = 16
+MAX_KERNEL_SIZE = 11
+MAX_NEIGHBOR_LIMIT = 1000
+MAX_RADIUS_FACTOR = 100.0
+MAX_KP_RADIUS = 20.0  # KPConv radius and kernel extent, in multiples of the layer's dl (shipped: 2.5, 2.0)
+MAX_FPFH_RADII = 8
+MAX_VOXEL_M = 100.0
+
+
+def bounded(name: str, value: Any, low: float, high: float, integer: bool = False, low_open: bool = False) -> Any:
+    """``value`` as an int (``integer``) or a float when it is a finite number in [low, high] (``(low,
+    high]`` with ``low_open``); else :class:`ModelConfigError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ModelConfigError(f"{name} must be a number, got {value!r}")
+    inside = (low < value if low_open else low <= value) and value <= high  # False for NaN
+    if not inside or (integer and value != int(value)):
+        kind = "an integer" if integer else "a number"
+        raise ModelConfigError(f"{name} must be {kind} in {'(' if low_open else '['}{low:g}, {high:g}], got {value!r}")
+    return int(value) if integer else float(value)
+
+
 def check_fpfh_head(radius_factors: list[float], max_nn: list[int], hidden: int, channels: int
                     ) -> tuple[list[float], list[int]]:
     """The FPFH head's radii (voxels) and neighbour caps as floats / ints, or :class:`ModelConfigError`
-    when they differ in length, a radius is not positive, a cap or a size is below 1."""
-    if len(radius_factors) != len(max_nn):
+    when they differ in length, a radius is not positive, a cap or a size is below 1 (or any is
+    above its bound)."""
+    if not isinstance(radius_factors, (list, tuple)) or not isinstance(max_nn, (list, tuple)) or len(radius_factors) != len(max_nn):
         raise ModelConfigError(f"fpfh_head_radius_factors {radius_factors} and fpfh_head_max_nn {max_nn} differ in length")
-    if any(not factor > 0 for factor in radius_factors) or any(limit < 1 for limit in max_nn):
-        raise ModelConfigError(f"fpfh head radii must be positive and neighbour caps at least 1, got {radius_factors} / {max_nn}")
-    if hidden < 1 or channels < 1:
-        raise ModelConfigError(f"fpfh head sizes must be positive, got {hidden} / {channels}")
-    return [float(factor) for factor in radius_factors], [int(limit) for limit in max_nn]
+    if len(radius_factors) > MAX_FPFH_RADII:
+        raise ModelConfigError(f"the fpfh head takes at most {MAX_FPFH_RADII} radii, got {len(radius_factors)}")
+    radii = [bounded("fpfh_head_radius_factors", factor, 0, MAX_RADIUS_FACTOR, low_open=True) for factor in radius_factors]
+    caps = [bounded("fpfh_head_max_nn", limit, 1, MAX_NEIGHBOR_LIMIT, integer=True) for limit in max_nn]
+    bounded("fpfh_head_hidden", hidden, 1, MAX_CHANNELS, integer=True)
+    bounded("fpfh_head_channels", channels, 1, MAX_CHANNELS, integer=True)
+    return radii, caps
 
 
 def scaled_width(channels: int, width: float) -> int:
@@ -92,18 +124,27 @@ class ModelConfig:
     def __post_init__(self) -> None:
         self.fpfh_head_radius_factors, self.fpfh_head_max_nn = check_fpfh_head(
             self.fpfh_head_radius_factors, self.fpfh_head_max_nn, self.fpfh_head_hidden, self.fpfh_head_channels)
-        if not 0.0 <= self.fpfh_weight < 1.0:
+        if not isinstance(self.fpfh_weight, numbers.Real) or not 0.0 <= self.fpfh_weight < 1.0:
             raise ModelConfigError(f"fpfh_weight must be in [0, 1), got {self.fpfh_weight!r}")
         if self.variant not in VARIANTS:
             raise ModelConfigError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
-        for name in ("voxel_size", "kp_first_subsampling_dl", "kp_conv_radius", "kp_extent", "sfcn_width", "kpfcn_width"):
-            if not getattr(self, name) > 0:
-                raise ModelConfigError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.conv1_kernel_size < 1 or self.conv1_kernel_size % 2 == 0:
+        for name, high in (("voxel_size", MAX_VOXEL_M), ("kp_first_subsampling_dl", MAX_VOXEL_M),
+                           ("kp_conv_radius", MAX_KP_RADIUS), ("kp_extent", MAX_KP_RADIUS),
+                           ("sfcn_width", MAX_WIDTH), ("kpfcn_width", MAX_WIDTH)):
+            bounded(name, getattr(self, name), 0, high, low_open=True)
+        for name in ("bn_momentum", "kp_bn_momentum"):
+            bounded(name, getattr(self, name), 0, 1)
+        for name, high in (("in_channels", MAX_IN_CHANNELS), ("out_channels", MAX_CHANNELS),
+                           ("kp_out_channels", MAX_CHANNELS), ("attention_head_channels", MAX_CHANNELS),
+                           ("feedforward_mult", MAX_FEEDFORWARD_MULT)):
+            bounded(name, getattr(self, name), 1, high, integer=True)
+        kernel = bounded("conv1_kernel_size", self.conv1_kernel_size, 1, MAX_KERNEL_SIZE, integer=True)
+        if kernel % 2 == 0:
             raise ModelConfigError(f"conv1_kernel_size must be odd and positive, got {self.conv1_kernel_size}")
-        if len(self.neighbor_limits) != 4 or min(self.neighbor_limits) < 1:
+        if not isinstance(self.neighbor_limits, (list, tuple)) or len(self.neighbor_limits) != 4:
             raise ModelConfigError(f"neighbor_limits must be 4 positive counts, got {self.neighbor_limits}")
-        self.neighbor_limits = [int(n) for n in self.neighbor_limits]
+        self.neighbor_limits = [bounded("neighbor_limits", n, 1, MAX_NEIGHBOR_LIMIT, integer=True)
+                                for n in self.neighbor_limits]
 
     @property
     def has_fpfh_head(self) -> bool:

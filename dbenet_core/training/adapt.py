@@ -13,20 +13,25 @@
 
 Everything is written into ``.<DIR>.adapt-work`` next to ``DIR`` and moved into place at the end, so
 ``DIR`` is either complete or absent; ``--resume`` continues an interrupted fine-tuning from that
-folder's checkpoint (the pseudo poses and the before measurement are computed again, deterministically).
+folder's checkpoint, reusing the pseudo poses saved there (``pseudo_poses.json``, keyed by the bag's
+digest and every setting they depend on, so another bag or configuration computes them again; the
+before measurement is computed again, deterministically). SIGTERM or Ctrl-C stop the run with one
+line on stderr naming the kept work folder (exit 143 / 130).
 Verdict: ``improved`` (the adapted model is recommended), ``unchanged`` (within the noise margin
 of :func:`~dbenet_core.training.adapt_report.compare`; the input model stays recommended) or
 ``worse``. Exit codes: 0 improved or unchanged, 1 worse (kept-out scores dropped; the input model
-stays recommended), 2 bad input.
+stays recommended), 2 bad input, 130 / 143 stopped by SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -56,12 +61,16 @@ from dbenet_core.training.pseudo_poses import (
     PseudoTrajectory,
     candidate_pairs,
     check_pairs,
+    load_pseudo_ground_truth,
+    save_pseudo_ground_truth,
     sequential_trajectory,
 )
 from dbenet_core.training.trainer import FREEZE_STRATEGIES, TrainConfig, train
 
 PRESET_OF_VOXEL = {0.025: "indoor", 0.3: "outdoor"}
 TEACHERS = ("fpfh", "model")
+PSEUDO_POSES_FILE = "pseudo_poses.json"
+EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT / SIGTERM, as a shell reports them
 
 
 @dataclass
@@ -133,7 +142,7 @@ def teacher_config(base: RegistrationConfig, config: AdaptConfig) -> Registratio
 
 def _trajectory(config: AdaptConfig, scans: BagScans, registration: RegistrationConfig) -> PseudoTrajectory:
     if config.poses is None and config.pose_topic is None:
-        return sequential_trajectory(scans.points, scans.stamps, registration)
+        return sequential_trajectory(scans.points, scans.stamps, registration, config.progress)
     given = read_pose_file(config.poses) if config.poses is not None else \
         read_pose_topic(config.bag, config.pose_topic, scans.frame_id)
     indices, poses = poses_at_scans(given, scans)
@@ -152,7 +161,7 @@ def _checked_pairs(config: AdaptConfig, scans: BagScans, trajectory: PseudoTraje
         raise AdaptInputError(f"no scan pair is {low}-{high} m apart within one part of the bag (the sensor moved at "
                               f"most {extent:.2f} m from its first pose along the {trajectory.source}): "
                               "adaptation needs a sensor that moves")
-    pairs, summary = check_pairs(scans.points, candidates, held_out, registration, config.checks)
+    pairs, summary = check_pairs(scans.points, candidates, held_out, registration, config.checks, config.progress)
     if (summary.survived < config.min_survival * summary.candidates or summary.training < config.min_training_pairs
             or summary.held_out < 1):
         raise AdaptInputError(
@@ -162,6 +171,30 @@ def _checked_pairs(config: AdaptConfig, scans: BagScans, trajectory: PseudoTraje
             f"registration {summary.rejected_registration} {summary.rejections}, low overlap {summary.low_overlap}, "
             f"disagreeing with the trajectory {summary.disagreeing}, failed triplets {summary.failed_triplets}")
     return pairs, summary
+
+
+def pseudo_key(config: AdaptConfig, digest: str, topic: str, setting: str, registration: RegistrationConfig) -> str:
+    """Digest of what the pseudo ground truth depends on: the bag, its topic, the teacher's
+    registration settings (model included), the pose source and the pair checks."""
+    poses = hashlib.sha256(Path(config.poses).read_bytes()).hexdigest() if config.poses is not None else None
+    parts = [digest, topic, setting, repr(registration), poses, config.pose_topic, repr(config.checks),
+             config.max_scans, config.min_scans, config.held_out_fraction, config.min_survival, config.min_training_pairs]
+    return hashlib.sha256(json.dumps(parts, default=str).encode()).hexdigest()
+
+
+def pseudo_ground_truth(config: AdaptConfig, work: Path, scans: BagScans, held_out: np.ndarray,
+                        registration: RegistrationConfig, setting: str, key: str):
+    """(trajectory, checked pairs, summary): on ``--resume`` those saved in ``work`` under ``key``,
+    else computed and saved there."""
+    cache = work / PSEUDO_POSES_FILE
+    cached = load_pseudo_ground_truth(cache, key) if config.resume else None
+    if cached is not None:
+        print(f"dbenet adapt: reusing the pseudo poses saved in {cache}", file=sys.stderr)
+        return cached
+    trajectory = _trajectory(config, scans, registration)
+    pairs, summary = _checked_pairs(config, scans, trajectory, held_out, registration, setting)
+    save_pseudo_ground_truth(cache, key, trajectory, pairs, summary)
+    return trajectory, pairs, summary
 
 
 def _datasets(scans: BagScans, pairs: list[CheckedPair], setting: str, voxel: float, crop: int | None, seed: int):
@@ -223,17 +256,17 @@ def held_out_mask(stamps: np.ndarray, fraction: float) -> np.ndarray:
 def _adapt_in(config: AdaptConfig, work: Path, model: str, setting: str, variant: str) -> dict:
     base = preset(setting)
     registration = teacher_config(base.replace(descriptor=dataclasses.replace(base.descriptor, model=model)), config)
-    scans = read_scans(config.bag, config.topic, base.voxel_size, config.max_scans, config.min_scans)
+    scans = read_scans(config.bag, config.topic, base.voxel_size, config.max_scans, config.min_scans, config.progress)
     digest = bag_sha256(config.bag)
     held_out = held_out_mask(scans.stamps, config.held_out_fraction)
-    trajectory = _trajectory(config, scans, registration)
-    pairs, summary = _checked_pairs(config, scans, trajectory, held_out, registration, setting)
+    key = pseudo_key(config, digest, scans.topic, setting, registration)
+    trajectory, pairs, summary = pseudo_ground_truth(config, work, scans, held_out, registration, setting, key)
     evaluation_pairs = [p for p in pairs if p.held_out][:config.max_eval_pairs]
 
     def measure(name: str, label: str) -> dict:
         measured = registration.replace(descriptor=dataclasses.replace(registration.descriptor, name="dbenet", model=name))
         return evaluate_model(scans, evaluation_pairs, trajectory, held_out, measured, setting,
-                              config.repeats, config.seed, label)
+                              config.repeats, config.seed, label, config.progress)
 
     before = measure(model, "before")
     train_config = TrainConfig(
@@ -317,14 +350,38 @@ def main(args: argparse.Namespace) -> int:
                          device=args.device, seed=args.seed, freeze=args.freeze, lr=args.lr, teacher=args.teacher,
                          crop_voxels=args.crop_voxels or None, max_scans=args.max_scans, threads=args.threads,
                          resume=args.resume, progress=not args.no_progress, checks=checks)
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         report = adapt(config)
     except InputError as error:
         print(f"dbenet adapt: error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except (KeyboardInterrupt, Terminated) as stop:
+        return _stopped(config, stop)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(json.dumps({key: report[key] for key in ("verdict", "dropped", "recommended_model", "before", "after")}))
     if report["dropped"]:
         print(f"dbenet adapt: the kept-out scores dropped ({', '.join(report['dropped'])}); keep using "
               f"{report['recommended_model']}", file=sys.stderr)
         return EXIT_REJECTED
     return 0
+
+
+class Terminated(BaseException):
+    """Raised by the SIGTERM handler of :func:`main` (a BaseException, like KeyboardInterrupt)."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
+def _stopped(config: AdaptConfig, stop: BaseException) -> int:
+    """One line on stderr: which signal stopped the run and what its work folder keeps."""
+    work = _work_dir(Path(config.out))
+    name, code = ("SIGTERM", EXIT_TERMINATED) if isinstance(stop, Terminated) else ("SIGINT", EXIT_INTERRUPTED)
+    kept = sorted(p.name for p in work.iterdir()) if work.is_dir() else []
+    saved = (f"kept {work} ({', '.join(kept) or 'empty'}): rerun with --resume to continue from its checkpoint "
+             "and pseudo poses") if kept else "nothing was saved"
+    print(f"dbenet adapt: stopped by {name}; {config.out} was not written; {saved}", file=sys.stderr)
+    return code

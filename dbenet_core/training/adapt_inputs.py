@@ -75,7 +75,8 @@ def _choose_topic(bag: Path, topic: str | None) -> str:
     return topics[0]
 
 
-def read_scans(bag: Path, topic: str | None, voxel_size: float, max_scans: int, min_scans: int) -> BagScans:
+def read_scans(bag: Path, topic: str | None, voxel_size: float, max_scans: int, min_scans: int,
+               progress: bool = True) -> BagScans:
     """Up to ``max_scans`` clouds of ``topic`` (evenly spread), downsampled at ``voxel_size / 2`` metres.
 
     Raises :class:`AdaptInputError` without a PointCloud2 topic or with fewer than ``min_scans`` clouds."""
@@ -84,7 +85,8 @@ def read_scans(bag: Path, topic: str | None, voxel_size: float, max_scans: int, 
     every = max(1, math.ceil(total / max_scans))
     points, stamps, indices, frame_id = [], [], [], ""
     clouds = iter_pointclouds(bag, topic, every=every, on_error="report")
-    for position, cloud in enumerate(tqdm(clouds, total=math.ceil(total / every), desc="read bag", unit="scan")):
+    for position, cloud in enumerate(tqdm(clouds, total=math.ceil(total / every), desc="read bag", unit="scan",
+                                               disable=not progress)):
         if not isinstance(cloud, BagCloud) or len(cloud.cloud.xyz) == 0:
             continue
         kept = np.asarray(voxel_downsample(cloud.cloud.xyz, voxel_size / 2).points, dtype=np.float32)

@@ -42,13 +42,14 @@ def unrefined(config: RegistrationConfig) -> RegistrationConfig:
 
 def evaluate_model(scans: BagScans, pairs: list[CheckedPair], trajectory: PseudoTrajectory,
                    held_out: np.ndarray, config: RegistrationConfig, setting: str, repeats: int, seed: int,
-                   label: str) -> dict:
+                   label: str, progress: bool = True) -> dict:
     """Inlier ratio, success rate under random poses and odometry ATE of ``config``'s model (module docstring)."""
     config, points = unrefined(config), scans.points
     rng = np.random.default_rng(seed)
     max_rotation, max_translation = SUCCESS_LIMITS[setting]
     ratios, successes = [], []
-    for pair in tqdm([p for p in pairs for _ in range(repeats)], desc=f"evaluate {label}", unit="pair"):
+    for pair in tqdm([p for p in pairs for _ in range(repeats)], desc=f"evaluate {label}", unit="pair",
+                     disable=not progress):
         source = points[pair.source]
         move = random_pose(setting, source, rng)
         truth = pair.T_target_source @ invert_transform(move)

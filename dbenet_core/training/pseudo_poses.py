@@ -16,8 +16,12 @@ Frames: ``T_world_sensor`` poses, ``T_target_source`` pairs; metres, degrees.
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -93,12 +97,13 @@ class PairSummary:
         return self.training + self.held_out
 
 
-def sequential_trajectory(points: list[np.ndarray], stamps: np.ndarray, config: RegistrationConfig) -> PseudoTrajectory:
+def sequential_trajectory(points: list[np.ndarray], stamps: np.ndarray, config: RegistrationConfig,
+                          progress: bool = True) -> PseudoTrajectory:
     """Scan-to-scan registration of every scan (``tracking="learned"``, the constant-velocity prior
     kept across gaps of up to ``PRIOR_PERIODS`` periods); scans that were never registered get no pose."""
     odometry = Odometry(config, LEARNED_ODOMETRY)
     indices, poses, segments, segment = [], [], [], 0
-    for index, cloud in enumerate(tqdm(points, desc="pseudo poses", unit="scan")):
+    for index, cloud in enumerate(tqdm(points, desc="pseudo poses", unit="scan", disable=not progress)):
         step = odometry.register_frame(cloud, float(stamps[index]))
         segment += int(step.reinitialized)
         if step.accepted or step.reinitialized:
@@ -159,13 +164,14 @@ def _agrees(T_a: np.ndarray, T_b: np.ndarray, max_translation: float, max_rotati
 
 
 def check_pairs(points: list[np.ndarray], candidates: list[tuple[int, int, np.ndarray, float]], held_out: np.ndarray,
-                config: RegistrationConfig, checks: PairCheckConfig) -> tuple[list[CheckedPair], PairSummary]:
+                config: RegistrationConfig, checks: PairCheckConfig, progress: bool = True
+                ) -> tuple[list[CheckedPair], PairSummary]:
     """Register every candidate directly and keep the consistent ones (module docstring)."""
     summary = PairSummary(candidates=len(candidates))
     features = _FeatureCache(points, config)
     max_translation = checks.max_translation_factor * config.voxel_size
     kept: dict[tuple[int, int], CheckedPair] = {}
-    for source, target, chained, distance in tqdm(candidates, desc="check pairs", unit="pair"):
+    for source, target, chained, distance in tqdm(candidates, desc="check pairs", unit="pair", disable=not progress):
         result = register_features(features(source), features(target), config, prior=chained)
         if not result.accepted:
             summary.rejected_registration += 1
@@ -204,3 +210,34 @@ def _triplet_votes(kept: dict[tuple[int, int], CheckedPair], max_translation: fl
                 for key in ((i, j), (j, k), (i, k)):
                     votes[key] = votes.get(key, 0) + vote
     return votes
+
+
+def save_pseudo_ground_truth(path: Path, key: str, trajectory: PseudoTrajectory, pairs: list[CheckedPair],
+                             summary: PairSummary) -> None:
+    """Write the trajectory, the checked pairs and their summary to ``path`` (JSON, atomically), under
+    ``key`` (what they were computed from: bag, topic, model, settings)."""
+    record = {"key": key,
+              "trajectory": {"indices": trajectory.indices.tolist(), "poses": trajectory.poses.tolist(),
+                             "segments": trajectory.segments.tolist(), "source": trajectory.source},
+              "pairs": [{**dataclasses.asdict(pair), "T_target_source": pair.T_target_source.tolist()} for pair in pairs],
+              "summary": dataclasses.asdict(summary)}
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(record))
+    os.replace(partial, path)
+
+
+def load_pseudo_ground_truth(path: Path, key: str) -> tuple[PseudoTrajectory, list[CheckedPair], PairSummary] | None:
+    """What :func:`save_pseudo_ground_truth` wrote to ``path`` under ``key``; None when the file is
+    absent, unreadable or was written under another key (a different bag or configuration)."""
+    try:
+        record = json.loads(path.read_text())
+        if record.get("key") != key:
+            return None
+        saved = record["trajectory"]
+        trajectory = PseudoTrajectory(np.asarray(saved["indices"], dtype=int), np.asarray(saved["poses"], dtype=float).reshape(-1, 4, 4),
+                                      np.asarray(saved["segments"], dtype=int), saved["source"])
+        pairs = [CheckedPair(**{**pair, "T_target_source": np.asarray(pair["T_target_source"], dtype=float)})
+                 for pair in record["pairs"]]
+        return trajectory, pairs, PairSummary(**record["summary"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None

@@ -129,8 +129,8 @@ def _add_pipeline_arguments(parser: argparse.ArgumentParser, default_preset: str
     parser.add_argument("--model", help="shipped model name (indoor, outdoor) or checkpoint path (default: the preset's)")
     parser.add_argument("--device", help="torch device of the network, e.g. cpu or cuda (default: the preset's, cpu)")
     parser.add_argument("--fpfh-weight", type=float,
-                        help="share of FPFH in the dbenet descriptor, in [0, 1) (default: the model's own, outdoor 0.9, "
-                             "indoor 0; 0: the network alone)")
+                        help="share of FPFH in the dbenet descriptor, in [0, 1) (default: the model's own, from its JSON; "
+                             "0: the network alone)")
     parser.add_argument("--voxel", type=_positive_float, help="voxel size in metres (default: the preset's)")
     parser.add_argument("--keypoints", type=int, help="random keypoints per cloud for matching (default: the preset's; 0: all)")
     parser.add_argument("--refine", action="store_true", help="refine with point-to-plane ICP (default: the preset's)")

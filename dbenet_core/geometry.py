@@ -115,6 +115,12 @@ def motion_magnitude(transform: np.ndarray) -> tuple[float, float]:
     return rotation_angle_deg(transform[:3, :3]), float(np.linalg.norm(transform[:3, 3]))
 
 
+def within(transform: np.ndarray, limits: tuple[float, float]) -> bool:
+    """Whether a relative motion is at most ``limits`` = (metres, degrees) in both translation and rotation."""
+    rotation_deg, translation = motion_magnitude(transform)
+    return translation <= limits[0] and rotation_deg <= limits[1]
+
+
 def scale_motion(transform: np.ndarray, factor: float) -> np.ndarray:
     """Constant-velocity extrapolation of a rigid motion: its rotation vector and its translation
     scaled by ``factor`` (0 gives the identity, 1 the motion, 2 about twice it; the screw's

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.degeneracy import Degeneracy, find_degeneracy, point_to_plane_information, remap
-from dbenet_core.geometry import invert_transform, motion_magnitude, voxel_downsample
+from dbenet_core.geometry import invert_transform, motion_magnitude, voxel_downsample, within
 from dbenet_core.odometry.keyframes import GlobalKeyframe
 from dbenet_core.registration import Features, RegistrationResult, compute_features, register_features
 from dbenet_core.tracking import Keyframe
@@ -81,8 +81,7 @@ class KeyframeChecks:
 
     def beyond_tolerance(self, difference: np.ndarray) -> bool:
         """Whether two estimates differing by ``difference`` (4x4) disagree beyond the tolerance."""
-        rotation_deg, translation = motion_magnitude(difference)
-        return translation > self.tolerance[0] or rotation_deg > self.tolerance[1]
+        return not within(difference, self.tolerance)
 
     def submit(self, prepared: np.ndarray, keyframe: Keyframe, reference: GlobalKeyframe, pose: np.ndarray,
                stamp_s: float | None) -> None:

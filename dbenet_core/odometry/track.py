@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dbenet_core.geometry import invert_transform, motion_magnitude, scale_motion
+from dbenet_core.geometry import invert_transform, motion_magnitude, scale_motion, within
 from dbenet_core.tracking import Tracker, TrackResult
 
 
@@ -28,11 +28,6 @@ class Tracked:
 
     result: TrackResult
     note: str | None = None
-
-
-def _within(difference: np.ndarray, limits: tuple[float, float]) -> bool:
-    rotation_deg, translation = motion_magnitude(difference)
-    return translation <= limits[0] and rotation_deg <= limits[1]
 
 
 def _departure(pose: np.ndarray, reference: np.ndarray) -> str:
@@ -49,9 +44,9 @@ def track_scan(tracker: Tracker, prepared: np.ndarray, pose: np.ndarray, prior_p
     The first estimate within the gate of its seed stands; else two estimates from different
     seeds that agree stand (confirmed); else tracking failed."""
     first = tracker.track(prepared, prior_pose, prior_pose, poor_guess)
-    if first.reason is None and _within(invert_transform(prior_pose) @ first.pose, gate):
+    if first.reason is None and within(invert_transform(prior_pose) @ first.pose, gate):
         return Tracked(first)
-    at_rest = _within(invert_transform(pose) @ prior_pose, tolerance)
+    at_rest = within(invert_transform(pose) @ prior_pose, tolerance)
     seeds = [] if first.reason is None or poor_guess else [(prior_pose, "the prior with a wider reach")]
     if not at_rest and not poor_guess:  # after a gap, rest is no evidence: a self-similar place fits it too
         seeds.append((pose, "rest"))
@@ -62,9 +57,9 @@ def track_scan(tracker: Tracker, prepared: np.ndarray, pose: np.ndarray, prior_p
         retry = tracker.track(prepared, seed_pose, prior_pose, poor_guess=True)
         if retry.reason is not None:
             continue
-        if name != "halfway" and _within(invert_transform(seed_pose) @ retry.pose, gate):
+        if name != "halfway" and within(invert_transform(seed_pose) @ retry.pose, gate):
             return Tracked(retry, f"tracking from the prior failed ({first.reason}); tracked from {name}")
-        agreeing = [other for other in healthy if _within(invert_transform(other.pose) @ retry.pose, tolerance)]
+        agreeing = [other for other in healthy if within(invert_transform(other.pose) @ retry.pose, tolerance)]
         if agreeing:
             return Tracked(agreeing[0], f"tracking departed {_departure(agreeing[0].pose, prior_pose)} from the "
                                         f"prior (gate {gate[0]:.2f} m / {gate[1]:.1f} deg), confirmed from {name}")

@@ -41,3 +41,15 @@ def test_counts_in_the_configuration_are_none_or_positive(section, values):
     """0 means "all" / "torch's default" only as a node parameter; in the configuration it is an error."""
     with pytest.raises(ValueError, match="at least 1"):
         RegistrationConfig.from_dict({section: values})
+
+
+@pytest.mark.parametrize("field, value", [
+    ("gap_periods", 0.0), ("jump_sigmas", -1.0), ("keyframe_rotation_deg", 0.0), ("blind_speed", -1.0),
+    ("blind_acceleration", float("nan")), ("step_sigma_fraction", -0.1), ("min_information_share", 1.0),
+    ("min_information_share", -0.01), ("max_correction_deg", -5.0), ("tracking", "kalman"),
+])
+def test_odometry_config_refuses_out_of_range_values_naming_the_field(field, value):
+    from dbenet_core.config import OdometryConfig
+
+    with pytest.raises(ConfigError, match=f"odometry.{field}"):
+        OdometryConfig(**{field: value})

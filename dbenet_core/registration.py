@@ -26,8 +26,6 @@ import numpy as np
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.errors import InputError
 from dbenet_core.estimation import (
-    check_ambiguity,
-    check_gates,
     covariance_from_information,
     evaluate,
     inlier_mask,
@@ -37,6 +35,7 @@ from dbenet_core.estimation import (
     root_mean_square,
 )
 from dbenet_core.features import describe
+from dbenet_core.gates import check_ambiguity, check_gates
 from dbenet_core.geometry import change_frame, crop_range, estimate_viewpoint, make_transform, random_sample_indices
 from dbenet_core.matching import correspondences
 from dbenet_core.ransac import ransac, second_mode_inliers

@@ -1,4 +1,4 @@
-"""dbenet_core.estimation: information and covariance of an estimate, acceptance gates."""
+"""dbenet_core.estimation: information and covariance of an estimate, ICP refinement."""
 
 from __future__ import annotations
 
@@ -9,8 +9,6 @@ from scipy.spatial.transform import Rotation
 from dbenet_core.config import ConfigError, GateConfig, RefineConfig, RegistrationConfig
 from dbenet_core.estimation import (
     UNKNOWN_VARIANCE,
-    check_ambiguity,
-    check_gates,
     covariance_from_information,
     open3d_to_xyzrpy,
     point_to_point_information,
@@ -41,27 +39,6 @@ def test_degenerate_covariance_is_capped_and_stays_positive_definite():
     variances = np.linalg.eigvalsh(covariance)
     assert variances.min() > 0 and variances.max() <= UNKNOWN_VARIANCE * (1 + 1e-9)
     np.testing.assert_allclose(covariance, covariance.T)
-
-
-def test_gates_name_the_failing_gate():
-    config = fpfh_config(gates=GateConfig(min_inliers=10, min_fitness=0.2, max_translation=0.5, max_rotation_deg=10.0,
-                                          max_ambiguity=0.7))
-    step = make_transform(np.eye(3), [0.3, 0.0, 0.0])
-    assert check_gates(50, 0.5, 0.01, step, None, config) is None
-    assert check_ambiguity(0.7, config) is None
-    assert "max_ambiguity" in check_ambiguity(0.75, config)
-    assert "min_inliers" in check_gates(5, 0.5, 0.01, step, None, config)
-    assert "min_fitness" in check_gates(50, 0.1, 0.01, step, None, config)
-    assert "max_inlier_rmse" in check_gates(50, 0.5, 1.0, step, None, config)
-    assert "max_translation" in check_gates(50, 0.5, 0.01, step @ step, np.eye(4), config)
-    assert check_gates(50, 0.5, 0.01, step @ step, step, config) is None
-    turn = make_transform(Rotation.from_euler("z", 15, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
-    assert "max_rotation_deg" in check_gates(50, 0.5, 0.01, turn, np.eye(4), config)
-    assert check_gates(50, 0.5, 0.01, turn @ step @ step, None, config) is None, "no prior: no jump gates"
-    assert "finite" in check_gates(50, np.nan, 0.01, step, None, config)
-    assert "finite" in check_gates(50, 0.5, 0.01, np.full((4, 4), np.nan), None, config)
-    with pytest.raises(ConfigError, match="max_ambiguity"):
-        GateConfig(max_ambiguity=0.0)
 
 
 def test_icp_normals_use_the_configured_neighbour_count(terrain_features):

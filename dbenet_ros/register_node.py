@@ -25,30 +25,26 @@ cannot be used (empty, non-finite, missing fields, too large) yields a diagnosti
 from __future__ import annotations
 
 import dataclasses
-import os
 import signal
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, MutableMapping
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Generic, TypeVar
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import rclpy
-from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from dbenet_core.errors import InputError
 from dbenet_core.features import set_torch_threads
 from dbenet_core.odometry import Odometry
 from dbenet_core.registration import register, warm_up
+from dbenet_ros.inputs import InputSubscription, LatestSlot, Scan
 from dbenet_ros.outputs import (
     ALIGNED_POINTS,
     CORRESPONDENCES,
@@ -60,165 +56,21 @@ from dbenet_ros.outputs import (
     result_values,
 )
 from dbenet_ros.params import declare_parameters
+from dbenet_ros.qos import use_large_data_profile
 from dbenet_ros.sequential import SequentialStep
-from msg_tools.messages import rclpy_message_class, stamp_ns_of
+from msg_tools.messages import rclpy_message_class
 from msg_tools.pairing import ApproxTimePairer
 from msg_tools.pointcloud2 import decode_pointcloud2
 
 NODE_NAME = "dbenet_register"
-PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
-PROFILE_FILE = "fastdds_large_data.xml"
-QOS_CHECK_PERIOD_S = 1.0
 OUTPUT_DEPTH = 10
 TF_DEPTH = 100
 SPIN_PERIOD_S = 0.1
 SHUTDOWN_LOG_PERIOD_S = 5.0
 
-T = TypeVar("T")
-
 
 class InputRejected(InputError):
     """A message the node refuses before registration (e.g. more points than ``max_input_points``)."""
-
-
-def large_data_profile() -> Path:
-    """Path of ``config/fastdds_large_data.xml``: the installed share folder, else the source tree."""
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-
-        installed = Path(get_package_share_directory("dbenet_ros")) / "config" / PROFILE_FILE
-        if installed.is_file():
-            return installed
-    except (ImportError, OSError, PackageNotFoundError, ValueError):
-        pass
-    return Path(__file__).resolve().parents[1] / "config" / PROFILE_FILE
-
-
-def use_large_data_profile(environ: MutableMapping[str, str] = os.environ) -> Path | None:
-    """Point Fast DDS at the large-data profile unless the user chose a profile file already.
-
-    Must run before ``rclpy.init``. Returns the profile set, or None when the user's setting is
-    kept (or the file is missing).
-    """
-    if any(environ.get(name) for name in PROFILE_VARIABLES):
-        return None
-    profile = large_data_profile()
-    if not profile.is_file():
-        return None
-    for name in PROFILE_VARIABLES:
-        environ[name] = str(profile)
-    return profile
-
-
-class LatestSlot(Generic[T]):
-    """A one-item mailbox between callbacks and the worker: ``put`` never blocks and replaces an
-    item the worker has not taken yet (counted in ``dropped``)."""
-
-    def __init__(self) -> None:
-        self._condition = threading.Condition()
-        self._item: T | None = None
-        self._closed = False
-        self.dropped = 0
-
-    def put(self, item: T) -> None:
-        """Hold ``item``, replacing (and counting as dropped) an item not taken yet; ignored once closed."""
-        with self._condition:
-            if self._closed:
-                return
-            if self._item is not None:
-                self.dropped += 1
-            self._item = item
-            self._condition.notify()
-
-    def take(self) -> T | None:
-        """The newest item, waiting for one; None once the slot is closed."""
-        with self._condition:
-            while self._item is None and not self._closed:
-                self._condition.wait()
-            item, self._item = self._item, None
-            return item
-
-    def close(self) -> None:
-        """Close the slot: an item not taken yet is dropped (and counted), :meth:`take` returns None."""
-        with self._condition:
-            self._closed = True
-            if self._item is not None:
-                self.dropped += 1
-            self._item = None
-            self._condition.notify_all()
-
-
-@dataclass
-class Scan:
-    """One input message, the wall time it arrived (seconds, for latency only) and, once decoded,
-    its points ``[N, 3]`` (metres, message frame) and per-point times (seconds) when it has them."""
-
-    msg: Any
-    received_at: float
-    points: np.ndarray | None = None
-    times: np.ndarray | None = None
-
-    @property
-    def stamp_ns(self) -> int:
-        """The message's header stamp (ns)."""
-        return stamp_ns_of(self.msg.header)
-
-    @property
-    def frame_id(self) -> str:
-        """The message's header frame_id."""
-        return self.msg.header.frame_id
-
-
-def reliability_of_publishers(node: Node, topic: str) -> ReliabilityPolicy | None:
-    """Reliability to subscribe ``topic`` with so that every current publisher matches (as rosbag2 does):
-    RELIABLE when all offer reliable, BEST_EFFORT when any offers best effort, None without publishers."""
-    infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
-    if not infos:
-        return None
-    if all(info.qos_profile.reliability == ReliabilityPolicy.RELIABLE for info in infos):
-        return ReliabilityPolicy.RELIABLE
-    return ReliabilityPolicy.BEST_EFFORT
-
-
-class InputSubscription:
-    """A PointCloud2 subscription with keep-last ``depth`` and the configured reliability.
-
-    With ``auto`` it starts reliable and, every second of steady (wall) time, re-subscribes when the
-    publishers' QoS calls for another reliability (a reliable reader never matches a best-effort
-    writer). The timer is on a steady clock so that it also runs with ``use_sim_time`` before any /clock.
-    """
-
-    def __init__(self, node: Node, topic: str, callback: Callable[[Any], None], reliability: str, depth: int) -> None:
-        self._node, self._topic, self._callback, self._depth = node, topic, callback, depth
-        self._auto = reliability == "auto"
-        initial = ReliabilityPolicy.BEST_EFFORT if reliability == "best_effort" else ReliabilityPolicy.RELIABLE
-        self.reliability = initial
-        self._subscription = self._subscribe(initial)
-        self._timer = None
-        if self._auto:
-            self._timer = node.create_timer(QOS_CHECK_PERIOD_S, self.follow_publishers,
-                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
-
-    def close(self) -> None:
-        """Stop receiving: destroy the subscription (and the QoS check timer)."""
-        if self._timer is not None:
-            self._node.destroy_timer(self._timer)
-        self._node.destroy_subscription(self._subscription)
-
-    def _subscribe(self, reliability: ReliabilityPolicy) -> Any:
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth, reliability=reliability)
-        pointcloud2 = rclpy_message_class("sensor_msgs/msg/PointCloud2")
-        return self._node.create_subscription(pointcloud2, self._topic, self._callback, qos)
-
-    def follow_publishers(self) -> None:
-        """Re-subscribe when the publishers' reliability differs from the subscription's."""
-        wanted = reliability_of_publishers(self._node, self._topic)
-        if wanted is None or wanted == self.reliability:
-            return
-        self._node.destroy_subscription(self._subscription)
-        self._subscription = self._subscribe(wanted)
-        self.reliability = wanted
-        self._node.get_logger().info(f"{self._topic}: following the publishers, now {wanted.name.lower()}")
 
 
 class RegisterNode(Node):

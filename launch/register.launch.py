@@ -1,7 +1,7 @@
 """Launch dbenet_register with the shipped parameters.
 
 The node itself points Fast DDS at its large-data profile unless FASTRTPS_DEFAULT_PROFILES_FILE or
-FASTDDS_DEFAULT_PROFILES_FILE is set (register_node.use_large_data_profile).
+FASTDDS_DEFAULT_PROFILES_FILE is set (dbenet_ros.qos.use_large_data_profile).
 
     ros2 launch dbenet_ros register.launch.py points:=/kitti/velo/pointcloud
     ros2 launch dbenet_ros register.launch.py mode:=pair params_file:=/path/to/params.yaml

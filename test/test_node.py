@@ -35,7 +35,8 @@ from dbenet_core.odometry import OdometryStep  # noqa: E402
 from dbenet_ros.outputs import ODOMETRY, OutputBuilder, OutputOptions, twist_of  # noqa: E402
 from dbenet_ros.params import PARAMETERS, ParameterError, node_parameters, parameter_defaults, parameter_values  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
-from dbenet_ros.register_node import PROFILE_VARIABLES, RegisterNode, main, use_large_data_profile  # noqa: E402
+from dbenet_ros.qos import PROFILE_VARIABLES, use_large_data_profile  # noqa: E402
+from dbenet_ros.register_node import RegisterNode, main  # noqa: E402
 from msg_tools.messages import stamp_ns_of  # noqa: E402
 from msg_tools.pointcloud2 import encode_pointcloud2  # noqa: E402
 from msg_tools.poses import pose_msg_to_matrix  # noqa: E402

@@ -21,7 +21,7 @@ from pathlib import Path
 import yaml
 from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
 
-from msg_tools.mcap_recovery import MCAP_MAGIC, OP_CHUNK, OP_DATA_END, OP_FOOTER, RECORD_HEADER
+from msg_tools.recovery.mcap import MCAP_MAGIC, OP_CHUNK, OP_DATA_END, OP_FOOTER, RECORD_HEADER
 
 CHUNK_CRC_AT = 24  # in a chunk record's body: start time, end time, uncompressed size (u64 each), then crc (u32)
 

@@ -3,7 +3,7 @@
 Messages are deserialised with the bag's embedded definitions, falling back to the ROS 2 Jazzy
 typestore. Point clouds are reported with their *header* stamps (the pipeline's time), bag
 receive times only where stated. A damaged rosbag2 bag (cut short, overwritten) is read as far as
-it can be by :mod:`msg_tools.bag_recovery`; what was skipped goes to a :class:`ReadReport`. Every
+it can be by :mod:`msg_tools.recovery`; what was skipped goes to a :class:`ReadReport`. Every
 other failure to open, read or write a bag raises :class:`BagError`.
 """
 
@@ -31,9 +31,10 @@ from rosbags.typesys.base import TypesysError
 
 from dbenet_core.errors import InputError
 from msg_tools.bag_finish import name_storage_file, write_chunk_crcs
-from msg_tools.bag_recovery import BagDamageError, ReadReport, RecoveryReader, storage_files
 from msg_tools.messages import jazzy_typestore, stamp_ns_of
 from msg_tools.pointcloud2 import DecodedCloud, PointCloud2Error, decode_pointcloud2
+from msg_tools.recovery import RecoveryReader, storage_files
+from msg_tools.recovery.damage import BagDamageError, ReadReport
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 BAG_VERSION = 9
@@ -199,7 +200,7 @@ def iter_pointclouds(
     there is none or more than one. A message that cannot be deserialised or decoded raises BagError
     naming its index (``on_error="raise"``), or is yielded as a :class:`MalformedCloud` and reading
     goes on (``on_error="report"``; stamp and frame are then the bag's receive time and "" when the
-    header itself is unreadable). A damaged bag is read as far as it can be (:mod:`msg_tools.bag_recovery`):
+    header itself is unreadable). A damaged bag is read as far as it can be (:mod:`msg_tools.recovery`):
     the messages lost to the damage, and why, are added to ``report``, and the indices count the
     readable messages.
     """

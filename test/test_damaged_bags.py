@@ -1,5 +1,5 @@
 """Damaged bags are read as far as they can be: written with the project's writer, then cut short or
-overwritten; what is lost is counted and explained (msg_tools.bag_recovery)."""
+overwritten; what is lost is counted and explained (msg_tools.recovery)."""
 
 from __future__ import annotations
 

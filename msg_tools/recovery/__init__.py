@@ -12,7 +12,7 @@ keeps every message that is intact:
 - **sqlite3**: the message ids are listed without their data, skipping past a damaged table page;
   each message's data is then read on its own, and a row that cannot be read is skipped.
 - **ROS 1** (.bag): the records are scanned from the start without the index at the end
-  (:mod:`msg_tools.rosbag1_recovery`), chunk by chunk.
+  (:mod:`msg_tools.recovery.rosbag1`), chunk by chunk.
 
 Messages come in file order (a healthy bag's order for a bag recorded in time order); types come
 from the ROS 2 Jazzy typestore. What was skipped and why is added to a :class:`ReadReport`, with
@@ -29,14 +29,13 @@ from typing import Any
 
 import yaml
 
-from msg_tools.bag_damage import BagDamageError, ReadReport, RecoveredConnection
-from msg_tools.mcap_recovery import McapFile
 from msg_tools.messages import jazzy_typestore
-from msg_tools.rosbag1_recovery import Ros1File
-from msg_tools.sqlite_recovery import SqliteFile
+from msg_tools.recovery.damage import BagDamageError, ReadReport, RecoveredConnection
+from msg_tools.recovery.mcap import McapFile
+from msg_tools.recovery.rosbag1 import Ros1File
+from msg_tools.recovery.sqlite import SqliteFile
 
 STORES = {".mcap": McapFile, ".db3": SqliteFile, ".bag": Ros1File}
-__all__ = ["BagDamageError", "ReadReport", "RecoveredConnection", "RecoveryReader", "promised_counts", "storage_files"]
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""An mcap file read record by record, whatever its damage (see :mod:`msg_tools.bag_recovery`).
+"""An mcap file read record by record, whatever its damage (see :mod:`msg_tools.recovery`).
 
 Record layout (mcap spec): magic, then records of op (1 byte), length (uint64 LE) and body; the
 data section holds schemas, channels, messages and chunks (whose records may be compressed), each
@@ -21,7 +21,7 @@ from typing import Any
 
 from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
 
-from msg_tools.bag_damage import BagDamageError, ReadReport, RecoveredConnection
+from msg_tools.recovery.damage import BagDamageError, ReadReport, RecordDamage, RecoveredConnection
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX, OP_CHUNK_INDEX = 2, 3, 4, 5, 6, 7, 8
@@ -30,14 +30,6 @@ FOOTER_SIZE = 37  # op, length, summary start, summary offset start, crc, magic
 RECORD_HEADER = 9  # op (1 byte) + length (uint64)
 MESSAGE_HEADER = 22  # channel id u16, sequence u32, log time u64, publish time u64
 CHUNK_HEADER = 40  # start and end time, uncompressed size, crc, empty compression string, records length
-
-
-class _Damage(Exception):
-    """Internal: a record that cannot be parsed, at a byte offset."""
-
-    def __init__(self, offset: int, why: str) -> None:
-        super().__init__(f"offset {offset}: {why}")
-        self.offset = offset
 
 
 def _u16(data: Any, at: int) -> int:
@@ -54,15 +46,15 @@ def _string(data: Any, at: int) -> str:
 
 
 def _records(data: Any, start: int, end: int) -> Iterator[tuple[int, int, int]]:
-    """(op, body start, body end) of the mcap records in ``data[start:end]``; _Damage where one does not fit."""
+    """(op, body start, body end) of the mcap records in ``data[start:end]``; RecordDamage where one does not fit."""
     position = start
     while position < end:
         if end - position < RECORD_HEADER:
-            raise _Damage(position, f"{end - position} bytes left, a record needs {RECORD_HEADER}")
+            raise RecordDamage(position, f"{end - position} bytes left, a record needs {RECORD_HEADER}")
         op, length = data[position], _u64(data, position + 1)
         body = position + RECORD_HEADER
         if op == 0 or length > end - body:
-            raise _Damage(position, f"record op 0x{op:02x} of {length} bytes, {end - body} left")
+            raise RecordDamage(position, f"record op 0x{op:02x} of {length} bytes, {end - body} left")
         yield op, body, body + length
         position = body + length
 
@@ -116,7 +108,7 @@ class McapFile:
             return []
         try:
             return sorted(_u64(data, body + 16) for op, body, _ in _records(data, summary, footer) if op == OP_CHUNK_INDEX)
-        except _Damage:
+        except RecordDamage:
             return []
 
     def _scan(self, wanted: set[int] | None, findings: list[str]) -> Iterator[tuple[int, int, memoryview]]:
@@ -137,7 +129,7 @@ class McapFile:
                     else:
                         yield from self._record(op, data[body:body_end], wanted)
                 return
-            except _Damage as damage:
+            except RecordDamage as damage:
                 if data[damage.offset] == OP_CHUNK and end - damage.offset > RECORD_HEADER + CHUNK_HEADER:
                     yield from self._chunk(data[damage.offset + RECORD_HEADER : end], damage.offset, wanted, findings,
                                            cut=True)
@@ -181,7 +173,7 @@ class McapFile:
         try:
             for op, inner, inner_end in _records(records, 0, len(records)):
                 yield from self._record(op, records[inner:inner_end], wanted)
-        except _Damage as damage:
+        except RecordDamage as damage:
             findings.append(f"{self.path.name}: chunk at offset {offset} " + (
                 f"cut at {damage}; the messages before the cut read" if cut else
                 f"damaged at {damage}; the messages after the damage looked up in its message index"))
@@ -206,7 +198,7 @@ class McapFile:
             try:
                 op, body, body_end = next(_records(records, at, len(records)))
                 message = list(self._record(op, records[body:body_end], {channel})) if op == OP_MESSAGE else []
-            except (_Damage, StopIteration):
+            except (RecordDamage, StopIteration):
                 message = []
             if message:
                 yield message[0]

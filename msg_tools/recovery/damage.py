@@ -35,6 +35,15 @@ class ReadReport:
         return {"skipped": self.skipped, "notes": list(self.notes)}
 
 
+class RecordDamage(Exception):
+    """Internal to the storage readers: a record that cannot be parsed, at a byte ``offset`` of the
+    data being scanned (a file, or a chunk's records)."""
+
+    def __init__(self, offset: int, why: str) -> None:
+        super().__init__(f"offset {offset}: {why}")
+        self.offset = offset
+
+
 @dataclass(frozen=True)
 class RecoveredConnection:
     """A topic of a damaged bag: storage id (channel or topic id), name and message type."""

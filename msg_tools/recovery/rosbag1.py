@@ -1,4 +1,4 @@
-"""A ROS 1 bag (format 2.0) read record by record, whatever its damage (see :mod:`msg_tools.bag_recovery`).
+"""A ROS 1 bag (format 2.0) read record by record, whatever its damage (see :mod:`msg_tools.recovery`).
 
 Record layout: the magic ``#ROSBAG V2.0\\n``, then records of a header (uint32 length, then fields
 of uint32 length + ``name=value``, ``op`` giving the kind) and data (uint32 length + bytes). Chunks
@@ -23,22 +23,14 @@ from rosbags.rosbag1.reader import decompressors, normalize
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.msg import normalize_msgtype
 
-from msg_tools.bag_damage import BagDamageError, ReadReport, RecoveredConnection
+from msg_tools.recovery.damage import BagDamageError, ReadReport, RecordDamage, RecoveredConnection
 
 ROSBAG1_MAGIC = b"#ROSBAG V2.0\n"
 OP_MESSAGE, OP_CHUNK, OP_CONNECTION = 2, 5, 7
 
 
-class _Damage(Exception):
-    """Internal: a record that cannot be parsed, at a byte offset."""
-
-    def __init__(self, offset: int, why: str) -> None:
-        super().__init__(f"offset {offset}: {why}")
-        self.offset = offset
-
-
 def _records(data: bytes, start: int, end: int) -> Iterator[tuple[dict[str, bytes], bytes]]:
-    """(header fields, data) of the records in ``data[start:end]``; _Damage where one does not fit,
+    """(header fields, data) of the records in ``data[start:end]``; RecordDamage where one does not fit,
     after yielding what there is of a chunk record that the end cuts (its data then shorter)."""
     position = start
     while position < end:
@@ -47,11 +39,11 @@ def _records(data: bytes, start: int, end: int) -> Iterator[tuple[dict[str, byte
             fields = _fields(data, position + 4, header_end) if header_end <= end else {}
             data_size = struct.unpack_from("<I", data, header_end)[0] if header_end + 4 <= end else end
         except struct.error:
-            raise _Damage(position, f"{end - position} bytes left, not a whole record header") from None
+            raise RecordDamage(position, f"{end - position} bytes left, not a whole record header") from None
         if header_end + 4 + data_size > end:
             if fields.get("op") == bytes([OP_CHUNK]):
                 yield fields, data[header_end + 4 : end]
-            raise _Damage(position, f"record of {header_end - position} + {data_size} bytes, {end - position} left")
+            raise RecordDamage(position, f"record of {header_end - position} + {data_size} bytes, {end - position} left")
         yield fields, data[header_end + 4 : header_end + 4 + data_size]
         position = header_end + 4 + data_size
 
@@ -63,7 +55,7 @@ def _fields(data: bytes, at: int, end: int) -> dict[str, bytes]:
         length = struct.unpack_from("<I", data, at)[0]
         name, separator, value = data[at + 4 : at + 4 + length].partition(b"=")
         if not separator or at + 4 + length > end:
-            raise _Damage(at, "a header field that is not name=value")
+            raise RecordDamage(at, "a header field that is not name=value")
         fields[name.decode(errors="replace")] = value
         at += 4 + length
     return fields
@@ -133,7 +125,7 @@ class Ros1File:
                     yield from self._chunk(fields, body, wanted, findings)
                 else:
                     yield from self._record(fields, body, wanted)
-        except _Damage as damage:
+        except RecordDamage as damage:
             findings.append(f"{self.path.name}: unreadable record at {damage}; "
                             f"{len(data) - damage.offset} bytes skipped (the rest of the file)")
 
@@ -149,7 +141,7 @@ class Ros1File:
         try:
             for inner, inner_body in _records(records, 0, len(records)):
                 yield from self._record(inner, inner_body, wanted)
-        except _Damage as damage:
+        except RecordDamage as damage:
             findings.append(f"{self.path.name}: a chunk damaged at {damage}; the rest of the chunk skipped")
 
     def _record(self, fields: dict[str, bytes], body: bytes, wanted: set[int] | None) -> Iterator[tuple[int, int, bytes]]:

@@ -1,4 +1,4 @@
-"""A rosbag2 sqlite3 file read row by row, whatever its damage (see :mod:`msg_tools.bag_recovery`).
+"""A rosbag2 sqlite3 file read row by row, whatever its damage (see :mod:`msg_tools.recovery`).
 
 SQLite refuses a file shorter than its header says ("database disk image is malformed"), so the
 file is opened through an apsw VFS that reads zeros past the cut: the pages that were lost then
@@ -16,7 +16,7 @@ from typing import Any
 
 import apsw
 
-from msg_tools.bag_damage import BagDamageError, ReadReport, RecoveredConnection
+from msg_tools.recovery.damage import BagDamageError, ReadReport, RecoveredConnection
 
 SQLITE_HEADER = 100
 SQLITE_PROBE_LIMIT = 48  # ids past a damaged page are probed at L + 2**k, k < this

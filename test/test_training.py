@@ -167,7 +167,7 @@ def test_kitti_pairs_are_far_enough_apart_and_use_the_pose_ground_truth(tmp_path
 
 
 def _train_config(tmp_path, out_name="run", **overrides):
-    from dbenet_core.training.trainer import TrainConfig
+    from dbenet_core.training.train_config import TrainConfig
 
     root = tmp_path / "data"
     if not root.is_dir():
@@ -181,7 +181,7 @@ def _train_config(tmp_path, out_name="run", **overrides):
 
 def _fixed_pair_loss(model, pair) -> float:
     from dbenet_core.model import prepare_batch
-    from dbenet_core.training.trainer import contrastive_terms
+    from dbenet_core.training.batch_loss import contrastive_terms
 
     model.eval()
     with torch.no_grad():
@@ -243,7 +243,8 @@ def test_init_transfer_and_freeze_keep_frozen_weights_unchanged(tmp_path):
 
 
 def test_training_options_are_checked(tmp_path):
-    from dbenet_core.training.trainer import TrainingError, train
+    from dbenet_core.training.train_config import TrainingError
+    from dbenet_core.training.trainer import train
 
     with pytest.raises(TrainingError, match="--freeze needs --init"):
         train(_train_config(tmp_path, freeze="encoder"))
@@ -271,7 +272,7 @@ def test_ddp_two_processes_keep_replicas_identical(tmp_path):
 
     import torch.multiprocessing as mp
 
-    from dbenet_core.training.trainer import ProcessInfo, batch_indices
+    from dbenet_core.training.distributed import ProcessInfo, batch_indices
 
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
@@ -357,7 +358,8 @@ def test_a_model_with_an_fpfh_weight_trains_on_the_descriptor_registration_compu
     from dbenet_core.features import dbenet_features
     from dbenet_core.model import prepare_batch
     from dbenet_core.training.fused_descriptors import fpfh_settings, training_descriptors
-    from dbenet_core.training.trainer import TrainingError, build_datasets, train
+    from dbenet_core.training.train_config import TrainingError
+    from dbenet_core.training.trainer import build_datasets, train
 
     result = train(_train_config(tmp_path, steps=2, fpfh_weight=0.5, fused_loss=True, val_root=tmp_path / "data",
                                  val_pairs=1))

@@ -44,6 +44,7 @@ from dbenet_core.checkpoints import SHIPPED_MODELS, load_model, save_checkpoint
 from dbenet_core.config import RefineConfig, RegistrationConfig, preset
 from dbenet_core.datasets.training_pairs import AugmentConfig, PairDataset, PairRecord
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError
+from dbenet_core.model import FREEZE_STRATEGIES
 from dbenet_core.training.adapt_inputs import (
     AdaptInputError,
     BagScans,
@@ -65,7 +66,8 @@ from dbenet_core.training.pseudo_poses import (
     save_pseudo_ground_truth,
     sequential_trajectory,
 )
-from dbenet_core.training.trainer import FREEZE_STRATEGIES, TrainConfig, train
+from dbenet_core.training.train_config import TrainConfig
+from dbenet_core.training.trainer import train
 
 PRESET_OF_VOXEL = {0.025: "indoor", 0.3: "outdoor"}
 TEACHERS = ("fpfh", "model")

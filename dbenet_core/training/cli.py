@@ -72,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """The :class:`TrainConfig` of parsed ``train`` arguments."""
-    from dbenet_core.training.trainer import TrainConfig
+    from dbenet_core.training.train_config import TrainConfig
 
     device = args.device
     if device == "cuda" and "LOCAL_RANK" in os.environ:

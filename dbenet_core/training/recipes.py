@@ -31,7 +31,9 @@ import torch
 from dbenet_core.checkpoints import load_model, save_checkpoint
 from dbenet_core.sparse import SparseConv3d
 from dbenet_core.training.provenance import config_provenance
-from dbenet_core.training.trainer import STATE_FILE, TrainConfig, TrainResult, train
+from dbenet_core.training.run_state import STATE_FILE
+from dbenet_core.training.train_config import TrainConfig
+from dbenet_core.training.trainer import TrainResult, train
 
 DATASET_OF_PRESET = {"indoor": "threedmatch", "outdoor": "kitti"}
 TRANSFER_FREEZE = "encoder+decoder"

@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from msg_tools.quaternions import rotation_to_quaternion  # noqa: F401 - dbenet_core.metrics imports it from here
+
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """4x4 transform from a 3x3 rotation and a 3-vector translation (metres)."""
@@ -79,14 +81,6 @@ def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
     """The rotation (orthonormal, det +1) nearest a 3x3 ``matrix`` in the Frobenius norm (SVD projection)."""
     left, _, right = np.linalg.svd(matrix)
     return left @ np.diag([1.0, 1.0, np.linalg.det(left @ right)]) @ right
-
-
-def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``[4]`` (x, y, z, w; sign chosen so that w >= 0) of a 3x3 rotation matrix."""
-    quaternion = Rotation.from_matrix(rotation).as_quat()
-    if quaternion[3] < 0:
-        quaternion = -quaternion
-    return quaternion / np.linalg.norm(quaternion)
 
 
 def rotation_angle_deg(rotation: np.ndarray) -> float:

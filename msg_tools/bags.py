@@ -29,8 +29,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.serde import SerdeError
 from rosbags.typesys.base import TypesysError
 
-from dbenet_core.errors import InputError
 from msg_tools.bag_finish import name_storage_file, write_chunk_crcs
+from msg_tools.errors import InputError
 from msg_tools.messages import jazzy_typestore, stamp_ns_of
 from msg_tools.pointcloud2 import DecodedCloud, PointCloud2Error, decode_pointcloud2
 from msg_tools.recovery import RecoveryReader, storage_files

@@ -18,7 +18,7 @@ import numpy as np
 from rosbags.interfaces import Nodetype, Typestore
 from rosbags.typesys import Stores, get_typestore
 
-from dbenet_core.errors import InputError
+from msg_tools.errors import InputError
 
 Flavour = Union[Literal["rclpy", "rosbags"], Typestore]
 

@@ -15,8 +15,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.errors import DbenetError
-from dbenet_core.geometry import rotation_to_quaternion
+from msg_tools.errors import DbenetError
 from msg_tools.messages import (
     Flavour,
     MessageError,
@@ -27,6 +26,7 @@ from msg_tools.messages import (
     rclpy_message_class,
     stamp_ns_of,
 )
+from msg_tools.quaternions import rotation_to_quaternion
 
 __all__ = [
     "Tf2MsgsUnavailableError",

@@ -11,7 +11,6 @@ import pytest
 from dbenet_core.cli import main as dbenet
 from dbenet_core.config import DescriptorConfig, preset
 from dbenet_core.registration import register
-from dbenet_core.geometry import rotation_to_quaternion
 from dbenet_core.synthetic import generate_drive
 from dbenet_core.training.adapt_report import compare
 from dbenet_core.training.adapt_inputs import poses_at_scans, read_pose_file, read_pose_topic, read_scans
@@ -19,6 +18,7 @@ from msg_tools.bags import BagWriter
 from msg_tools.messages import jazzy_typestore
 from msg_tools.pointcloud2 import encode_pointcloud2
 from msg_tools.poses import pose_stamped
+from msg_tools.quaternions import rotation_to_quaternion
 
 # A sparse 16-beam sensor, 2 m between scans: about 4,000 points a scan keep registration fast.
 SENSOR = {"num_beams": 16, "elevation_max_deg": 15.0, "elevation_min_deg": -15.0, "azimuth_resolution_deg": 1.0,

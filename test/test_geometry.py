@@ -1,4 +1,4 @@
-"""dbenet_core.geometry: transforms, quaternions, range crop, voxel grid, motion scaling."""
+"""dbenet_core.geometry: transforms, range crop, voxel grid, motion scaling."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ from dbenet_core.geometry import (
     invert_transform,
     make_transform,
     rotation_angle_deg,
-    rotation_to_quaternion,
     scale_motion,
     transform_errors,
     transform_points,
@@ -19,14 +18,6 @@ from dbenet_core.geometry import (
 )
 
 from terrain import KNOWN_MOTION
-
-
-def test_rotation_to_quaternion_has_non_negative_w_and_round_trips():
-    for rotvec in ([0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [0.0, 0.0, np.pi - 1e-3], [2.0, 1.0, -1.5]):
-        rotation = Rotation.from_rotvec(rotvec).as_matrix()
-        quaternion = rotation_to_quaternion(rotation)
-        assert quaternion[3] >= 0.0 and np.linalg.norm(quaternion) == pytest.approx(1.0)
-        np.testing.assert_allclose(Rotation.from_quat(quaternion).as_matrix(), rotation, atol=1e-12)
 
 
 def test_geometry_helpers():

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib.util
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -26,6 +28,7 @@ from msg_tools.poses import (
     tf_message,
     transform_stamped,
 )
+from msg_tools.quaternions import rotation_to_quaternion
 
 TF2_MSGS_AVAILABLE = importlib.util.find_spec("tf2_msgs") is not None
 STAMP_NS = 1_663_929_585_478_487_730
@@ -52,6 +55,14 @@ def test_matrix_pose_round_trip_with_normalised_xyzw_quaternion(seed: int) -> No
     assert np.isclose(np.linalg.norm(quaternion), 1.0) and quaternion[3] >= 0
     np.testing.assert_allclose(pose_to_matrix(position, quaternion), T, atol=1e-12)
     np.testing.assert_allclose(pose_to_matrix(position, 3.0 * quaternion), T, atol=1e-12)
+
+
+def test_rotation_to_quaternion_has_non_negative_w_and_round_trips() -> None:
+    for rotvec in ([0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [0.0, 0.0, np.pi - 1e-3], [2.0, 1.0, -1.5]):
+        rotation = Rotation.from_rotvec(rotvec).as_matrix()
+        quaternion = rotation_to_quaternion(rotation)
+        assert quaternion[3] >= 0.0 and np.linalg.norm(quaternion) == pytest.approx(1.0)
+        np.testing.assert_allclose(Rotation.from_quat(quaternion).as_matrix(), rotation, atol=1e-12)
 
 
 def test_quaternion_order_is_x_y_z_w() -> None:
@@ -279,3 +290,15 @@ def test_tf2_msgs_unavailable_is_in_the_error_family() -> None:
 
     assert issubclass(Tf2MsgsUnavailableError, DbenetError) and issubclass(Tf2MsgsUnavailableError, ImportError)
     assert not issubclass(Tf2MsgsUnavailableError, InputError)
+
+
+def test_msg_tools_imports_nothing_from_dbenet_core_or_dbenet_ros() -> None:
+    """msg_tools is the layer below the pipeline: importing every one of its modules loads neither."""
+    script = (
+        "import pkgutil, sys, importlib, msg_tools\n"
+        "for module in pkgutil.walk_packages(msg_tools.__path__, 'msg_tools.'):\n"
+        "    importlib.import_module(module.name)\n"
+        "print(sorted(name for name in sys.modules if name.split('.')[0] in ('dbenet_core', 'dbenet_ros')))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True)
+    assert result.stdout.strip() == "[]"

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from dbenet_core.errors import InputError
+from msg_tools.errors import InputError
 
 
 class BagDamageError(InputError):

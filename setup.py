@@ -29,7 +29,7 @@ setup(
             "replay = dbenet_ros.replay:main",
             "play_bag = dbenet_ros.play_bag:main",
             "dbenet = dbenet_core.cli:main",
-            "kitti2bag = msg_tools.kitti2bag:main",
+            "kitti2bag = dbenet_ros.kitti2bag:main",
         ],
     },
 )

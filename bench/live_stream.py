@@ -45,9 +45,9 @@ sys.path.insert(0, str(ROOT))
 
 from dbenet_core.datasets.kitti import KittiSequence  # noqa: E402
 from dbenet_ros.demo import run_live, summarise, weights_problem  # noqa: E402
+from dbenet_ros.kitti2bag import convert  # noqa: E402
 from dbenet_ros.trajectory import latency_figures, trajectory_errors  # noqa: E402
 from msg_tools.bags import iter_messages  # noqa: E402
-from msg_tools.kitti2bag import convert  # noqa: E402
 from msg_tools.messages import stamp_ns_of  # noqa: E402
 from msg_tools.poses import pose_msg_to_matrix  # noqa: E402
 from odometry import cell, run_kiss_icp  # noqa: E402  (bench/odometry.py: its table cell and KISS-ICP runner)

@@ -66,7 +66,7 @@ def write_drive_bag(drive: Any, out_dir: Path) -> tuple[Path, np.ndarray, np.nda
     ``out_dir/drive_bag`` (both replaced: a second demo run starts afresh); returns (bag, header
     stamps ns, ground-truth poses T_first_velo)."""
     from dbenet_core.synthetic import write_kitti_sequence
-    from msg_tools.kitti2bag import convert
+    from dbenet_ros.kitti2bag import convert
 
     kitti, bag = out_dir / "kitti", out_dir / "drive_bag"
     for earlier in (kitti, bag):
@@ -81,7 +81,7 @@ def write_drive_bag(drive: Any, out_dir: Path) -> tuple[Path, np.ndarray, np.nda
 def start_register_node(descriptor: str, environment: dict[str, str], log_path: Path) -> subprocess.Popen:
     """register_node in its own process, reading /kitti/velo/pointcloud, output to ``log_path``; one
     torch thread, as in config/register_node.yaml (the player and the recorder share the cores)."""
-    from msg_tools.kitti2bag import POINTCLOUD_TOPIC
+    from dbenet_ros.kitti2bag import POINTCLOUD_TOPIC
 
     command = [sys.executable, "-m", "dbenet_ros.register_node", "--ros-args", "-p", "preset:=outdoor",
                "-p", f"descriptor:={descriptor}", "-p", "threads:=1", "-p", "use_sim_time:=true",

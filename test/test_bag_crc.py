@@ -13,7 +13,7 @@ import yaml
 from rosbags.highlevel import AnyReader
 
 from bag_helpers import write_drive_bag
-from msg_tools import kitti2bag
+from dbenet_ros import kitti2bag
 from msg_tools.bags import BagCloud, ReadReport, iter_messages, iter_pointclouds
 from msg_tools.messages import jazzy_typestore
 

@@ -19,8 +19,8 @@ from dbenet_core.cli import main as dbenet_main
 from dbenet_core.datasets.kitti import KittiSequence
 from dbenet_core.io import PointCloudIOError, read_points, write_points
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
+from dbenet_ros.kitti2bag import main as kitti2bag_main
 from msg_tools.bags import iter_pointclouds
-from msg_tools.kitti2bag import main as kitti2bag_main
 
 KITTI_SCANS = Path("kitti") / "seq00_000000_000001"
 
@@ -165,7 +165,7 @@ def test_every_reader_refuses_a_file_cut_short(tmp_path: Path, suffix: str) -> N
 def test_kitti2bag_stopped_by_sigterm_leaves_nothing_behind(tmp_path: Path) -> None:
     sequence = write_kitti_sequence(generate_drive(num_scans=30, seed=3), tmp_path / "long").sequence_dir
     bag = tmp_path / "out_bag"
-    process = subprocess.Popen([sys.executable, "-m", "msg_tools.kitti2bag", str(sequence), str(bag)],
+    process = subprocess.Popen([sys.executable, "-m", "dbenet_ros.kitti2bag", str(sequence), str(bag)],
                                cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60

@@ -23,8 +23,8 @@ from dbenet_core.datasets.kitti import (
     write_times,
     write_velodyne_bin,
 )
+from dbenet_ros.kitti2bag import ODOMETRY_TOPIC, POINTCLOUD_TOPIC, POSE_TOPIC, main
 from msg_tools.bags import count_messages, iter_messages, iter_pointclouds
-from msg_tools.kitti2bag import ODOMETRY_TOPIC, POINTCLOUD_TOPIC, POSE_TOPIC, main
 from msg_tools.poses import pose_msg_to_matrix, pose_to_matrix
 
 KITTI_SCANS = "kitti/seq00_000000_000001"

@@ -23,7 +23,7 @@ from dbenet_ros.play_bag import PlayOptions, main as play_bag_main, parse_remaps
 from bag_helpers import write_drive_bag  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
 from msg_tools.bags import iter_pointclouds  # noqa: E402
-from msg_tools.kitti2bag import POINTCLOUD_TOPIC, convert  # noqa: E402
+from dbenet_ros.kitti2bag import POINTCLOUD_TOPIC, convert  # noqa: E402
 from msg_tools.messages import stamp_ns_of  # noqa: E402
 from msg_tools.pointcloud2 import decode_pointcloud2  # noqa: E402
 from msg_tools.poses import pose_msg_to_matrix  # noqa: E402

@@ -13,9 +13,9 @@ from bag_helpers import write_drive_bag
 from dbenet_core.datasets.kitti import KittiSequence, read_poses
 from dbenet_core.geometry import transform_errors
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
+from dbenet_ros.kitti2bag import convert
 from dbenet_ros.replay import main as replay_main
 from msg_tools.bags import BagCloud, MalformedCloud, iter_messages, iter_pointclouds
-from msg_tools.kitti2bag import convert
 from msg_tools.messages import stamp_ns_of
 from msg_tools.poses import pose_to_matrix
 

@@ -18,11 +18,11 @@ from scipy.spatial.transform import Rotation
 from bag_helpers import write_drive_bag
 from dbenet_core.geometry import transform_errors
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
+from dbenet_ros.kitti2bag import POINTCLOUD_TOPIC, POSE_TOPIC, convert
 from dbenet_ros.replay import main as replay_main
 from dbenet_ros.sequential import SequentialStep
 from dbenet_ros.trajectory import Trajectory, ground_truth_at
 from msg_tools.bags import BagWriter, iter_messages
-from msg_tools.kitti2bag import POINTCLOUD_TOPIC, POSE_TOPIC, convert
 from msg_tools.poses import pose_msg_to_matrix, tf_message, transform_stamped
 
 FAST = ["--descriptor", "fpfh", "-p", "voxel_size:=0.5", "-p", "publish_markers:=false"]

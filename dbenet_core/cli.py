@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 LAZY_SUBCOMMANDS = {
     "train": ("dbenet_core.training.cli", "train or fine-tune a descriptor network"),
     "synth": ("dbenet_core.synthetic.cli", "generate synthetic indoor fragments or outdoor drives"),
-    "train-head": ("dbenet_core.training.fpfh_head", "train a model's learned FPFH head (rotation-invariant part)"),
+    "train-head": ("dbenet_core.training.train_head", "train a model's learned FPFH head (rotation-invariant part)"),
     "adapt": ("dbenet_core.training.adapt", "fine-tune the descriptor on a robot's own unlabelled bag"),
 }
 EXIT_ACCEPTED = 0

@@ -19,7 +19,7 @@ from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.model.config import ModelConfigError
 from dbenet_core.model.fpfh_head import describe_histograms, multiscale_fpfh
 from dbenet_core.registration import compute_features
-from dbenet_core.training.fpfh_head import HeadTrainingConfig, build_pairs, control_descriptors, nearest_inlier_ratio, train_head
+from dbenet_core.training.train_head import HeadTrainingConfig, build_pairs, control_descriptors, nearest_inlier_ratio, train_head
 
 HEAD = {"fpfh_head_radius_factors": [5.0, 10.0], "fpfh_head_max_nn": [100, 100], "fpfh_head_hidden": 16,
         "fpfh_head_channels": 8}

@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core import yardstick  # noqa: E402
+from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 
 MEASURED_ONLY = 1e9
 """A finite ``max_ambiguity`` that no estimate reaches: the second search runs, the gate never refuses."""
@@ -51,7 +52,7 @@ def sweep_table(trials: list[yardstick.Trial], thresholds: list[float]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     yardstick.add_trial_arguments(parser)
-    parser.set_defaults(shared_data=Path(__file__).resolve().parents[2] / "shared" / "data", groups=["hilti", "kitti"], threads=1)
+    parser.set_defaults(shared_data=shared_data_folder(), groups=["hilti", "kitti"], threads=1)
     parser.add_argument("--thresholds", type=float, nargs="+", default=[0.5, 0.6, 0.7])
     parser.add_argument("--hilti-frames", type=int, nargs=2, metavar=("FIRST", "STOP"),
                         default=[yardstick.HILTI_TEST_FRAMES.start, yardstick.HILTI_TEST_FRAMES.stop])

@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core import yardstick  # noqa: E402
 from dbenet_core.config import preset  # noqa: E402
+from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_core.features import set_torch_threads  # noqa: E402
 
 TRAINING_FRAMES = range(0, 20)
@@ -33,7 +34,7 @@ TRAINING_FRAMES = range(0, 20)
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    parser.add_argument("--shared-data", type=Path, default=shared_data_folder())
     parser.add_argument("--model", default="outdoor", help="shipped name or checkpoint path")
     parser.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.5, 0.7, 0.8, 0.9, 0.95])
     parser.add_argument("--poses", type=int, default=1, help="random yaws per pair besides the recorded pose")

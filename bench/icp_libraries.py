@@ -26,10 +26,11 @@ import small_gicp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core.datasets.kitti import read_poses  # noqa: E402
+from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_core.geometry import invert_transform, rotation_error_deg  # noqa: E402
 from dbenet_core.synthetic import generate_drive  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data_folder()
 
 
 def sequence_kitti() -> tuple[list[np.ndarray], np.ndarray]:

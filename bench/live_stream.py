@@ -44,6 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dbenet_core.datasets.kitti import KittiSequence  # noqa: E402
+from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_ros.demo import run_live, summarise, weights_problem  # noqa: E402
 from dbenet_ros.kitti2bag import convert  # noqa: E402
 from dbenet_ros.trajectory import latency_figures, trajectory_errors  # noqa: E402
@@ -53,7 +54,7 @@ from msg_tools.poses import pose_msg_to_matrix  # noqa: E402
 from odometry import cell, run_kiss_icp  # noqa: E402  (bench/odometry.py: its table cell and KISS-ICP runner)
 from odometry_cases import kitti_sequence  # noqa: E402
 
-DEFAULT_SEQUENCE = ROOT.parent / "shared" / "data" / "train" / "hilti_os0_rate"
+DEFAULT_SEQUENCE = shared_data_folder() / "train" / "hilti_os0_rate"
 KISS_THREADS = 1
 ESTIMATORS = ("tracking", "learned")
 

@@ -24,12 +24,13 @@ import torch
 from scipy.spatial import cKDTree
 
 from dbenet_core.config import preset
+from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.geometry import random_sample_indices
 from dbenet_core.io import read_points
 from dbenet_core.matching import nearest_neighbour_pairs
 from dbenet_core.registration import compute_features
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data_folder()
 PAIRS = (
     ("redkitchen 5->0", "3dmatch/redkitchen_0_5/cloud_bin_5.npy", "3dmatch/redkitchen_0_5/cloud_bin_0.npy", "indoor"),
     ("KITTI 1->0", "kitti/seq00_000000_000001/000001.bin", "kitti/seq00_000000_000001/000000.bin", "outdoor"),

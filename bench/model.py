@@ -28,13 +28,14 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.kpconv.pyramid import build_pyramid
 from dbenet_core.model import ModelConfig, build_model, prepare_batch
 from dbenet_core.model.inference import extract_features
 from dbenet_core.model.kpfcn import KPFCNInput
 from dbenet_core.sparse import SparseTensor, quantize
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data_folder()
 CASES = {
     "indoor": ("3dmatch/redkitchen_0_5/cloud_bin_0.npy", ModelConfig.indoor),
     "outdoor": ("kitti/seq00_000000_000001/000000.bin", ModelConfig.outdoor),
@@ -46,7 +47,7 @@ def read_cloud(relative: str) -> np.ndarray:
     """The benchmark cloud [N, 3] float32 metres (.npy, or KITTI .bin float32 x, y, z, reflectance)."""
     path = DATA / relative
     if not path.is_file():
-        sys.exit(f"benchmark data {path} not found (../shared/data from the repository root)")
+        sys.exit(f"benchmark data {path} not found (DBENET_SHARED_DATA, default ../shared/data from the repository root)")
     if path.suffix == ".bin":
         return np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3]
     return np.load(path).astype(np.float32)

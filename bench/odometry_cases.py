@@ -16,11 +16,12 @@ import numpy as np
 
 from dbenet_core.config import OdometryConfig
 from dbenet_core.datasets.kitti import read_poses, read_times, read_velodyne_bin
+from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.geometry import invert_transform, make_transform, motion_magnitude, transform_points
 from dbenet_core.synthetic import generate_drive
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAIN = ROOT.parent / "shared" / "data" / "train"
+TRAIN = shared_data_folder() / "train"
 HILTI, HILTI_RATE = TRAIN / "hilti_os0", TRAIN / "hilti_os0_rate"
 QUARTER_TURN = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 KIDNAP_FAR, KIDNAP_NEAR = make_transform(QUARTER_TURN, [20.0, 0.0, 0.0]), make_transform(QUARTER_TURN, [12.6, 0.0, 0.0])

@@ -20,13 +20,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core import yardstick  # noqa: E402
 from dbenet_core.config import preset  # noqa: E402
+from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_core.features import set_torch_threads  # noqa: E402
 from dbenet_core.registration import register  # noqa: E402
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    parser.add_argument("--shared-data", type=Path, default=shared_data_folder())
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()

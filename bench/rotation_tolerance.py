@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbenet_core import yardstick  # noqa: E402
+from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_core.features import set_torch_threads  # noqa: E402
 from dbenet_core.geometry import transform_points  # noqa: E402
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, inlier_ratio  # noqa: E402
@@ -48,7 +49,7 @@ def turned(points: np.ndarray, angle_deg: float, rng: np.random.Generator) -> np
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--shared-data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    parser.add_argument("--shared-data", type=Path, default=shared_data_folder())
     parser.add_argument("--angles", type=float, nargs="+", default=[0, 15, 30, 45, 60, 90, 180])
     parser.add_argument("--thicken", type=int, default=0)
     parser.add_argument("--jitter", type=float, default=0.0125)

@@ -4,10 +4,11 @@ Command (from the repository root)::
 
     .venv/bin/python bench/sparse_conv.py [--repeats 7] [--threads 1 2] [--output docs/benchmarks/sparse_conv.md]
 
-Voxelises ``../shared/data/3dmatch/redkitchen_0_5/cloud_bin_0.npy`` at 2.5 cm, runs the convolution
-chain of ResUNetBN2C (conv1 kernel 5; encoder 32-64-128-256 with residual blocks, decoder with
-transposed convolutions onto the encoder sites and skip concatenation; ReLU between layers, no batch
-norm) and measures, per distinct layer and for the whole chain:
+Voxelises ``3dmatch/redkitchen_0_5/cloud_bin_0.npy`` of the real data folder (``DBENET_SHARED_DATA``,
+default ``../shared/data``) at 2.5 cm, runs the convolution chain of ResUNetBN2C (conv1 kernel 5;
+encoder 32-64-128-256 with residual blocks, decoder with transposed convolutions onto the encoder
+sites and skip concatenation; ReLU between layers, no batch norm) and measures, per distinct layer
+and for the whole chain:
 
 - forward / backward time (median of ``--repeats``) and kernel-map build time, and which evaluation
   :func:`dbenet_core.sparse.conv.uses_implicit_gemm` picks (implicit GEMM or one GEMM per offset),
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "benchmarks" / "sparse_conv.md")
     args = parser.parse_args(argv)
     if not args.fragment.is_file():
-        print(f"fragment not found: {args.fragment} (the real data lives in ../shared/data)", file=sys.stderr)
+        print(f"fragment not found: {args.fragment} (the real data folder: DBENET_SHARED_DATA, default ../shared/data)", file=sys.stderr)
         return 1
     torch.set_num_threads(args.threads[0])
     torch.manual_seed(0)

@@ -9,10 +9,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.sparse import SparseConv3d, SparseTensor, cat
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-FRAGMENT = REPO_ROOT.parent / "shared" / "data" / "3dmatch" / "redkitchen_0_5" / "cloud_bin_0.npy"
+FRAGMENT = shared_data_folder() / "3dmatch" / "redkitchen_0_5" / "cloud_bin_0.npy"
 VOXEL_SIZE = 0.025
 
 

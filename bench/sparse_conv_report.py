@@ -71,7 +71,7 @@ def render(layers: list[LayerResult], chains: list[ChainResult], rss_growth: int
         f"Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; every time is the median of {repeats} runs "
         "after one warm-up (other jobs share the cores, so compare only figures of the same run).",
         "",
-        f"Input: 3DMatch 7-scenes-redkitchen fragment 0 (`{FRAGMENT.relative_to(REPO_ROOT.parent)}`) voxelised at "
+        f"Input: 3DMatch 7-scenes-redkitchen fragment 0 (`{os.path.relpath(FRAGMENT, REPO_ROOT.parent)}`) voxelised at "
         f"{VOXEL_SIZE} m: " + ", ".join(f"{n} sites at stride {s}" for s, n in sorted(level_sites.items())) + ".",
         "",
         "Layers: FCGF ResUNetBN2C's convolutions (conv1 kernel 5), ReLU between them, residual blocks and U-Net "

@@ -20,8 +20,10 @@ import sys
 import time
 from pathlib import Path
 
+from dbenet_core.datasets.paths import shared_data_folder
+
 ROOT = Path(__file__).resolve().parents[1]
-SCAN = ROOT.parent / "shared" / "data" / "kitti" / "seq00_000000_000001" / "000000.bin"
+SCAN = shared_data_folder() / "kitti" / "seq00_000000_000001" / "000000.bin"
 POLICIES = {"default": None, "PASSIVE": "PASSIVE"}
 CASE = """
 import json, sys, time

@@ -24,6 +24,8 @@ sys.path.insert(0, str(REPO / "test"))
 
 from shipped_weights_pairs import PAIRS, FeatureCache, measure  # noqa: E402
 
+from dbenet_core.datasets.paths import shared_data_folder
+
 
 def write_untrained(folder: Path) -> None:
     """Random-init networks of the shipped models' configurations, exported through the test variables."""
@@ -42,7 +44,7 @@ def write_untrained(folder: Path) -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--shared-data", type=Path, default=REPO.parent / "shared" / "data")
+    parser.add_argument("--shared-data", type=Path, default=shared_data_folder())
     parser.add_argument("--untrained", action="store_true", help="measure random-init networks of the same shape")
     parser.add_argument("--fused", action="store_true",
                         help="also measure each model's descriptor as shipped (fused with FPFH by its own weight)")

@@ -7,7 +7,7 @@
 #   DEVICE=cpu MINUTES=1 SEQUENCES=1 SCANS=12 bash scripts/train_gpu.sh   # the same on a CPU, as a check
 #
 # A run folder that exists ($RUN) is resumed. Environment: PY (python with the package installed),
-# SHARED (../shared/data), DATA (scratch folder), WORKERS (default: all cores).
+# SHARED (the real data folder: $DBENET_SHARED_DATA, default ../shared/data), DATA (scratch folder), WORKERS (default: all cores).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -16,7 +16,7 @@ MINUTES=${MINUTES:-8}
 SEQUENCES=${SEQUENCES:-32}
 SCANS=${SCANS:-60}
 WORKERS=${WORKERS:-$(nproc)}
-SHARED=${SHARED:-../shared/data}
+SHARED=${SHARED:-${DBENET_SHARED_DATA:-../shared/data}}
 DATA=${DATA:-/tmp/dbenet_train_data}
 RUN=${RUN:-$DATA/run}
 OUT=${OUT:-out/train_gpu}

@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-import os
 import random
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from dbenet_core.datasets.paths import shared_data_folder
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """The real third-party data folder ../shared/data; skips the test when it is absent."""
-    root = Path(os.environ.get("DBENET_SHARED_DATA", SHARED_DATA))
+    """The real third-party data folder (DBENET_SHARED_DATA, default ../shared/data); skips the test when it is absent."""
+    root = shared_data_folder()
     if not root.is_dir():
         pytest.skip(f"real test data not found at {root} (set DBENET_SHARED_DATA or place ../shared/data)")
     return root

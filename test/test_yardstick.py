@@ -1,7 +1,6 @@
 """The real-data yardstick (`dbenet eval real`): re-posing, the tables it prints, the real pairs it builds."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,9 +8,10 @@ from scipy.spatial import cKDTree
 
 from dbenet_core import yardstick
 from dbenet_core.cli import main as dbenet
+from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.geometry import motion_magnitude, transform_points
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SHARED = shared_data_folder()
 needs_shared = pytest.mark.skipif(not (SHARED / "3dmatch").is_dir(), reason=f"real data folder {SHARED} is absent")
 
 

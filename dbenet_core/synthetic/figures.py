@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.datasets.kitti import read_velodyne_bin
+from dbenet_core.datasets.paths import shared_data_folder
 
 Panel = tuple[str, np.ndarray]
 
@@ -93,7 +94,8 @@ def _voxelise(points: np.ndarray, voxel: float = 0.025) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     """Write the four comparison figures; returns the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=Path("../shared/data"), help="the real data folder")
+    parser.add_argument("--data", type=Path, default=shared_data_folder(),
+                        help="the real data folder (default: DBENET_SHARED_DATA, else ../shared/data)")
     parser.add_argument("--out", type=Path, default=Path("docs/images"), help="where the PNGs go")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

@@ -27,12 +27,12 @@ from dbenet_core.odometry import Odometry
 from dbenet_core.registration import compute_features, register, register_features
 from compare_common import (
     DATA,
+    DriveRun,
     GICP_DISTANCE,
     KITTI,
     Outcome,
     PAIRS,
     ROOT,
-    Trajectory,
     drive_truth,
     is_success,
     offset_guesses,
@@ -188,7 +188,7 @@ def run_pairs(descriptors: Descriptors, repeats: int, threads: int, seed: int, r
 
 
 def drive_odometry(method: str, config: RegistrationConfig, clock: NetworkClock | None, scans: list[np.ndarray],
-                   truth: np.ndarray) -> Trajectory:
+                   truth: np.ndarray) -> DriveRun:
     """:class:`Odometry` over the scans; each frame is scored against its actual reference scan
     (the last accepted one)."""
     odometry = Odometry(config, OdometryConfig(tracking="learned"))
@@ -207,10 +207,10 @@ def drive_odometry(method: str, config: RegistrationConfig, clock: NetworkClock 
                                   relative(truth, reference, index), seconds, accepted=step.accepted, stages=stages))
         if step.accepted or step.reinitialized:
             reference = index
-    return Trajectory(method, frames, np.array(poses))
+    return DriveRun(method, frames, np.array(poses))
 
 
-def run_drive(descriptors: Descriptors, drive: Any, threads: int) -> tuple[list[Trajectory], np.ndarray]:
+def run_drive(descriptors: Descriptors, drive: Any, threads: int) -> tuple[list[DriveRun], np.ndarray]:
     """Every method over a synthetic ``drive``; returns the trajectories and the ground-truth
     poses ``T_first_sensor``."""
     scans = [scan[:, :3] for scan in drive.scans]
@@ -244,7 +244,7 @@ def run_replay(descriptors: Descriptors, drive: Any) -> dict[str, dict[str, Any]
     return results
 
 
-def trajectory_summary(trajectory: Trajectory, truth: np.ndarray) -> dict[str, Any]:
+def trajectory_summary(trajectory: DriveRun, truth: np.ndarray) -> dict[str, Any]:
     """Frame times, pair success and (when poses exist) ATE / RPE (delta 1 frame) of a drive."""
     summary = time_summary(trajectory.frames)
     if trajectory.poses is not None:

@@ -1,5 +1,5 @@
 """Shared pieces of bench/compare.py: the real pairs, one outcome per registration, success
-criteria, the 30-degree guesses, trajectories and the peers' availability."""
+criteria, the 30-degree guesses, a method's drive (:class:`DriveRun`) and the peers' availability."""
 
 from __future__ import annotations
 
@@ -114,7 +114,7 @@ def offset_guesses(protocol: str, source: np.ndarray, truth: np.ndarray, seed: i
 
 
 @dataclass
-class Trajectory:
+class DriveRun:
     """A method's drive: per-frame outcomes (frames 1..N-1, relative motion against its reference
     scan) and the estimated poses ``T_first_sensor`` [N, 4, 4] (None when it builds none)."""
 

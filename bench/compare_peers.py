@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from dbenet_core.config import preset
 from dbenet_core.geometry import invert_transform
-from compare_common import GICP_DISTANCE, Outcome, Trajectory, offset_guesses, outcome, relative, require_peer
+from compare_common import DriveRun, GICP_DISTANCE, Outcome, offset_guesses, outcome, relative, require_peer
 
 
 @dataclass
@@ -44,7 +44,7 @@ def gicp_align(source: GicpCloud, target: GicpCloud, guess: np.ndarray, distance
     return np.asarray(result.T_target_source), time.perf_counter() - started
 
 
-def drive_gicp(scans: list[np.ndarray], truth: np.ndarray, threads: int) -> list[Trajectory]:
+def drive_gicp(scans: list[np.ndarray], truth: np.ndarray, threads: int) -> list[DriveRun]:
     """small_gicp scan-to-scan (each scan prepared once, its predecessor's preparation reused)
     from the identity (chained into a trajectory) and from the true motion 30 degrees off about z."""
     voxel, distance = preset("outdoor").voxel_size, GICP_DISTANCE["outdoor"]
@@ -63,11 +63,11 @@ def drive_gicp(scans: list[np.ndarray], truth: np.ndarray, threads: int) -> list
                 pose = pose @ transformation
                 poses.append(pose)
         previous = current
-    return [Trajectory(f"small_gicp ({name})", items, np.array(poses) if name == "identity" else None)
+    return [DriveRun(f"small_gicp ({name})", items, np.array(poses) if name == "identity" else None)
             for name, items in frames.items()]
 
 
-def drive_kiss_icp(scans: list[np.ndarray], truth: np.ndarray, threads: int) -> Trajectory:
+def drive_kiss_icp(scans: list[np.ndarray], truth: np.ndarray, threads: int) -> DriveRun:
     """KISS-ICP's ``register_frame`` over the scans (its defaults, max range 80 m like the outdoor
     preset, deskew off); frame i is scored by its relative motion to frame i - 1."""
     require_peer("kiss_icp")
@@ -89,11 +89,11 @@ def drive_kiss_icp(scans: list[np.ndarray], truth: np.ndarray, threads: int) -> 
             estimate = invert_transform(poses[index - 1]) @ poses[index]
             motion = relative(truth, index - 1, index)
             frames.append(outcome("kiss_icp", str(index), "outdoor", estimate, motion, seconds))
-    return Trajectory("kiss_icp", frames, np.array(poses))
+    return DriveRun("kiss_icp", frames, np.array(poses))
 
 
-def drive_identity(scans: list[np.ndarray], truth: np.ndarray) -> Trajectory:
+def drive_identity(scans: list[np.ndarray], truth: np.ndarray) -> DriveRun:
     """No registration: every motion estimated as the identity."""
     frames = [outcome("identity", str(index), "outdoor", np.eye(4), relative(truth, index - 1, index), 0.0)
               for index in range(1, len(scans))]
-    return Trajectory("identity", frames, np.repeat(np.eye(4)[None], len(scans), axis=0))
+    return DriveRun("identity", frames, np.repeat(np.eye(4)[None], len(scans), axis=0))

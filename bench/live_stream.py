@@ -47,7 +47,7 @@ from dbenet_core.datasets.kitti import KittiSequence  # noqa: E402
 from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_ros.demo import run_live, summarise, weights_problem  # noqa: E402
 from dbenet_ros.kitti2bag import convert  # noqa: E402
-from dbenet_ros.trajectory import latency_figures, trajectory_errors  # noqa: E402
+from dbenet_ros.run_figures import latency_figures, trajectory_errors  # noqa: E402
 from msg_tools.bags import iter_messages  # noqa: E402
 from msg_tools.messages import stamp_ns_of  # noqa: E402
 from msg_tools.poses import pose_msg_to_matrix  # noqa: E402
@@ -122,7 +122,7 @@ def run_replays(bag: Path, out_dir: Path, runs: int, preset: str, descriptor: st
 
 
 def error_figures(metrics: dict[str, Any]) -> dict[str, float]:
-    """ATE / RPE RMSE of :func:`~dbenet_ros.trajectory.trajectory_errors` figures (NaN when absent)."""
+    """ATE / RPE RMSE of :func:`~dbenet_ros.run_figures.trajectory_errors` figures (NaN when absent)."""
     def rmse(key: str) -> float:
         return float(metrics.get(key, {}).get("rmse", float("nan")))
     return {"ate_m": rmse("ate_m"), "rpe_m": rmse("rpe_translation_m"), "rpe_deg": rmse("rpe_rotation_deg")}

@@ -144,15 +144,16 @@ def run_live(bag: Path, stamps_ns: np.ndarray, descriptor: str, rate: float, pac
 def summarise(recorded: dict[str, Any], stamps_ns: np.ndarray, truth: np.ndarray, out_dir: Path,
               descriptor: str) -> dict[str, Any]:
     """Metrics of the recorded odometry against the ground truth; writes the trajectory files and plot."""
-    from dbenet_ros.trajectory import Trajectory, latency_figures, plot_trajectory, trajectory_errors, write_tum
+    from dbenet_core.trajectory import Trajectory, write_tum
+    from dbenet_ros.run_figures import latency_figures, plot_trajectory, trajectory_errors
     from msg_tools.messages import stamp_ns_of
     from msg_tools.poses import pose_msg_to_matrix
 
     odometry = recorded["odometry"]
     index_of = {int(stamp): index for index, stamp in enumerate(stamps_ns)}
     indices = [index_of[stamp_ns_of(msg.header)] for msg in odometry]
-    trajectory = Trajectory.of([stamp_ns_of(msg.header) for msg in odometry],
-                               [pose_msg_to_matrix(msg.pose.pose) for msg in odometry])
+    trajectory = Trajectory([stamp_ns_of(msg.header) for msg in odometry],
+                            [pose_msg_to_matrix(msg.pose.pose) for msg in odometry])
     statuses = [msg.status[0] for msg in recorded["diagnostics"]]
     values = [{kv.key: kv.value for kv in status.values} for status in statuses]
     last = values[-1] if values else {}

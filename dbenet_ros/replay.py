@@ -52,19 +52,12 @@ from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError, report_input_error
 from dbenet_core.features import set_torch_threads
 from dbenet_core.io import unwritable_reason
-from dbenet_ros.ground_truth import ground_truth_from_bag, ground_truth_from_file
+from dbenet_core.trajectory import Trajectory, write_kitti, write_tum
+from dbenet_ros.ground_truth import ground_truth_at, ground_truth_from_bag, ground_truth_from_file
 from dbenet_ros.outputs import DIAGNOSTICS, OutputOptions
 from dbenet_ros.params import DEFAULT_PRESET, NodeParameters, node_parameters
+from dbenet_ros.run_figures import latency_figures, plot_trajectory, trajectory_errors
 from dbenet_ros.sequential import SequentialStep
-from dbenet_ros.trajectory import (
-    Trajectory,
-    ground_truth_at,
-    latency_figures,
-    plot_trajectory,
-    trajectory_errors,
-    write_kitti,
-    write_tum,
-)
 from msg_tools.bags import BagError, BagWriter, MalformedCloud, ReadReport, count_messages, iter_pointclouds
 
 OUTPUT_NAMES = ("bag", "trajectory_tum.txt", "trajectory_kitti.txt", "trajectory.png", "metrics.json")
@@ -183,7 +176,7 @@ def replay(
     propagates. A damaged bag is read as far as it can be (``metrics["bag_damage"]``). The outputs
     for the clouds processed are written in every case: at the end, when ``stop`` is set (checked
     before each cloud), when the bag cannot be read further, and before a bug's exception propagates.
-    Raises BagError / ReplayError / GroundTruthError on bad input found before the work.
+    Raises BagError / ReplayError / GroundTruthError / TrajectoryError on bad input found before the work.
 
     ``odometry`` (default: :class:`OdometryConfig`) chooses the tracking mode and the stream
     rules; each cloud goes through :class:`dbenet_ros.sequential.SequentialStep`, the node's
@@ -249,14 +242,14 @@ def replay(
             except BagError as err:
                 stopped = f"the bag could not be read further: {err}"
     finally:
-        trajectory = Trajectory.of(stamps, poses)
+        trajectory = Trajectory(stamps, poses)
         if ground_truth_poses is not None:
             truth, truth_source = ground_truth_poses[indices], "file"
         else:
-            truth = None if in_bag is None else ground_truth_at(trajectory.stamps_ns, in_bag[0])
-            truth_source = None if truth is None else in_bag[1]
+            truth = None if in_bag is None else ground_truth_at(trajectory.stamps_ns, in_bag)
+            truth_source = None if truth is None else in_bag.source
             if in_bag is not None and truth is None and len(trajectory):
-                truth_note = (f"{in_bag[1]} has no pose at every cloud stamp (within 1 ms, or between poses at "
+                truth_note = (f"{in_bag.source} has no pose at every cloud stamp (within 1 ms, or between poses at "
                               "most 0.5 s apart): no ATE / RPE")
         metrics = {
             "bag": str(bag),

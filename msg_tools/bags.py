@@ -227,6 +227,12 @@ def iter_pointclouds(
             yield BagCloud(topic=chosen, stamp_ns=stamp_ns, frame_id=frame_id, cloud=cloud)
 
 
+def topic_types(path: Path | str) -> dict[str, str | None]:
+    """The message type of each topic of the bag at ``path`` (of a damaged bag: its readable part)."""
+    with _open_reader(path, ReadReport()) as reader:
+        return _topic_types(reader)
+
+
 def count_messages(path: Path | str, topic: str) -> int:
     """Number of messages on ``topic`` in the bag (of a damaged bag: the readable ones); BagError
     listing the topics when it is absent."""

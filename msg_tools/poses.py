@@ -38,6 +38,7 @@ __all__ = [
     "pose_with_covariance_stamped",
     "stamp_ns_of",
     "tf_message",
+    "transform_msg_to_matrix",
     "transform_stamped",
 ]
 
@@ -87,6 +88,12 @@ def pose_msg_to_matrix(pose: Any) -> np.ndarray:
     """4x4 transform of a geometry_msgs/Pose (either flavour)."""
     p, q = pose.position, pose.orientation
     return pose_to_matrix((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+
+
+def transform_msg_to_matrix(transform: Any) -> np.ndarray:
+    """4x4 T_parent_child (metres) of a geometry_msgs/Transform (either flavour)."""
+    t, q = transform.translation, transform.rotation
+    return pose_to_matrix((t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
 
 
 def _xyz_message(flavour: Flavour, msgtype: str, values: np.ndarray) -> Any:

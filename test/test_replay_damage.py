@@ -13,15 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from bag_helpers import write_drive_bag
-from dbenet_core.geometry import transform_errors
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
+from dbenet_core.trajectory import Trajectory
+from dbenet_ros.ground_truth import ground_truth_at
 from dbenet_ros.kitti2bag import POINTCLOUD_TOPIC, POSE_TOPIC, convert
 from dbenet_ros.replay import main as replay_main
 from dbenet_ros.sequential import SequentialStep
-from dbenet_ros.trajectory import Trajectory, ground_truth_at
 from msg_tools.bags import BagWriter, iter_messages
 from msg_tools.poses import pose_msg_to_matrix, tf_message, transform_stamped
 
@@ -226,22 +225,15 @@ def test_an_unusable_ground_truth_source_is_refused_before_the_work(kitti_bag_wi
         assert not (out / "bag").exists()
 
 
-def test_ground_truth_at_another_rate_and_phase_is_interpolated_at_the_cloud_stamps() -> None:
-    """Truth at 20 Hz, 37 ms out of phase with 10 Hz clouds (a curved drive): interpolated to < 1 mm
-    and 0.01 deg; stamps outside the truth, or between poses more than 0.5 s apart, have none."""
-    def pose(t: float) -> np.ndarray:
+def test_ground_truth_is_matched_within_1_ms_and_interpolated_across_at_most_half_a_second() -> None:
+    """Replay's matching of the truth to the cloud stamps (the interpolation itself: test_trajectory)."""
+    def at_x(x: float) -> np.ndarray:
         T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec([0.0, 0.05 * t, 0.4 * t]).as_matrix()
-        T[:3, 3] = (8.0 * np.sin(0.4 * t), 8.0 * (1 - np.cos(0.4 * t)), 0.1 * t)
+        T[0, 3] = x
         return T
 
-    truth_times = np.arange(0.0, 3.0, 0.05) + 0.037
-    truth = Trajectory.of([round(t * 1e9) for t in truth_times], [pose(t) for t in truth_times])
-    cloud_times = np.arange(0.1, 2.9, 0.1)
-    matched = ground_truth_at(np.array([round(t * 1e9) for t in cloud_times]), truth)
-    for estimate, t in zip(matched, cloud_times):
-        rotation_error, translation_error = transform_errors(estimate, pose(t))
-        assert translation_error < 1e-3 and rotation_error < 0.01, (t, translation_error, rotation_error)
-    assert ground_truth_at(np.array([0]), truth) is None, "before the first truth pose"
-    sparse = Trajectory.of([0, 10**9], [pose(0.0), pose(1.0)])
-    assert ground_truth_at(np.array([5 * 10**8]), sparse) is None, "truth 1 s apart is not interpolated"
+    truth = Trajectory([0, 4 * 10**8, 14 * 10**8], [at_x(0.0), at_x(1.0), at_x(2.0)])
+    matched = ground_truth_at(np.array([-10**6, 10**8, 4 * 10**8 + 10**6]), truth)
+    np.testing.assert_allclose(matched[:, 0, 3], [0.0, 0.25, 1.0])
+    assert ground_truth_at(np.array([-2 * 10**6]), truth) is None, "before the first truth pose"
+    assert ground_truth_at(np.array([9 * 10**8]), truth) is None, "truth 1 s apart is not interpolated"

@@ -8,8 +8,7 @@ dbenet_register:
   ros__parameters:
     mode: sequential
     preset: outdoor
-    # One torch thread: robust when other processes share the cores (on 2 cores, 2 threads were
-    # 2.7x slower than 1 with one core busy, 1.6x faster when idle; docs/benchmarks/threads.md).
+    # One torch thread: robust when other processes share the cores (docs/BENCHMARKS.md, "Threads").
     threads: 1
     # Jump gates for a vehicle scanned at 10 Hz: the deviation from the constant-velocity prior
     # (sequential mode only: a pair in pair mode has no prior, so they do not apply there).

@@ -2,9 +2,9 @@
 
 FPFH histograms depend only on the geometry around a point (distances and angles between normals),
 so a function of them is invariant to the cloud's pose by construction. The sparse-convolution
-network is not: it must learn invariance from rotated training pairs, which the 2-core CPU
-training here did not achieve indoors (docs/MODELS.md). A model whose configuration lists
-``fpfh_head_radius_factors`` carries this head: the hand-crafted columns of its fused descriptor
+network is not: it must learn invariance from rotated training pairs (why the indoor model carries
+this head: docs/MODELS.md). A model whose configuration lists ``fpfh_head_radius_factors``
+carries this head: the hand-crafted columns of its fused descriptor
 (:func:`dbenet_core.features.fuse_descriptors`) are then the head's output on FPFH at those radii
 instead of the preset's single-radius FPFH.
 

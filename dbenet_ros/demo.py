@@ -11,8 +11,8 @@
    latest-wins queue then drops what the node cannot keep up with); record odometry and diagnostics;
 4. print ATE / RPE against the drive's ground truth, latency and dropped frames, and write
    trajectory.png, trajectory_tum.txt and metrics.json into the output folder;
-5. register the shared real 3DMatch pair (../shared/data) with the ``dbenet register`` CLI when
-   that folder exists, and print its rotation / translation errors.
+5. register the shared real 3DMatch pair (``DBENET_SHARED_DATA``, default ../shared/data) with the
+   ``dbenet register`` CLI when that folder exists, and print its rotation / translation errors.
 
     python -m dbenet_ros.demo [--out DIR] [--scans N] [--realtime] [--rate R] [--seed S] [--descriptor dbenet|fpfh]
 """
@@ -33,9 +33,10 @@ from typing import Any
 
 import numpy as np
 
+from dbenet_core.datasets.paths import shared_data_folder
+
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
-THREEDMATCH_PAIR = SHARED_DATA / "3dmatch" / "geotransformer_demo"
+THREEDMATCH_PAIR = shared_data_folder() / "3dmatch" / "geotransformer_demo"
 NODE_START_TIMEOUT_S = 120.0
 DRAIN_TIMEOUT_S = 120.0
 

@@ -31,9 +31,10 @@ POSE_TYPES = (*POSE_OF, TF_TYPE)
 
 def read_bag_poses(bag: Path | str, topic: str, frame: str, to_frame: str | None = None) -> Trajectory:
     """The poses of ``frame`` (metres) on ``topic`` of ``bag`` at their header stamps (ns), moved to
-    ``to_frame`` along /tf_static when given; empty for a pose topic without messages. Raises
+    ``to_frame`` along /tf_static when given, their parent frame as the trajectory's ``world``;
+    empty for a pose topic without messages. Raises
     :class:`~dbenet_core.trajectory.TrajectoryError` for a topic of another type, a TFMessage topic
-    without a transform to ``frame`` or with several parents of it, or no /tf_static chain to
+    without a transform to ``frame``, poses of ``frame`` in several parent frames, or no /tf_static chain to
     ``to_frame``; BagError for a topic the bag has not."""
     types = topic_types(bag)
     msgtype = types.get(topic)
@@ -45,6 +46,7 @@ def read_bag_poses(bag: Path | str, topic: str, frame: str, to_frame: str | None
             stamps.append(stamp_ns_of(msg.header))
             poses.append(pose_msg_to_matrix(POSE_OF[msgtype](msg)))
             frames.append(getattr(msg, "child_frame_id", "") or frame)
+            parents.add(msg.header.frame_id)
             continue
         for stamped in msg.transforms:
             children.add(stamped.child_frame_id)
@@ -58,11 +60,12 @@ def read_bag_poses(bag: Path | str, topic: str, frame: str, to_frame: str | None
                               f"{', '.join(sorted(children)) or 'none'}")
     if len(parents) > 1:
         raise TrajectoryError(f"{bag}: {topic} gives {frame!r} several parents {sorted(parents)}")
-    source = f"bag {topic} {parents.pop()} -> {frame}" if parents else f"bag topic {topic}"
+    world = parents.pop() if parents else ""
+    source = f"bag {topic} {world} -> {frame}" if msgtype == TF_TYPE else f"bag topic {topic}"
     if to_frame is not None:
         moves = {child: static_transform(bag, child, to_frame) for child in set(frames)}
         poses = [pose @ moves[child] for pose, child in zip(poses, frames)]
-    return Trajectory(np.asarray(stamps, dtype=np.int64), poses, source)
+    return Trajectory(np.asarray(stamps, dtype=np.int64), poses, source, world)
 
 
 def static_transform(bag: Path | str, from_frame: str, to_frame: str) -> np.ndarray:

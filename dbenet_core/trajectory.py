@@ -40,12 +40,14 @@ class TrajectoryError(InputError):
 @dataclass
 class Trajectory:
     """Poses ``T_world_frame`` [T, 4, 4] (metres) at ``stamps_ns`` [T] int64 ns (None: no stamps, a
-    KITTI file), and ``source``, what they were read from (for messages and reports). Built in
-    stamp order: the poses are sorted by stamp, and of poses at the same stamp the first is kept."""
+    KITTI file), ``source``, what they were read from (for messages and reports), and ``world``,
+    the name of the world frame when the source names it (a pose topic's header frame_id), else "".
+    Built in stamp order: the poses are sorted by stamp, and of poses at the same stamp the first is kept."""
 
     stamps_ns: np.ndarray | None
     poses: np.ndarray
     source: str = ""
+    world: str = ""
 
     def __post_init__(self) -> None:
         self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)

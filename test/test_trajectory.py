@@ -117,7 +117,9 @@ def test_bag_poses_of_a_topic_and_of_a_tf_frame_moved_along_tf_static(tmp_path: 
     np.testing.assert_allclose(tf.poses, expected @ T_base_velo, atol=1e-12)
     np.testing.assert_allclose(read_bag_poses(bag, "/odom", "velo", to_frame="velo").poses, expected @ T_base_velo,
                                atol=1e-12)
-    np.testing.assert_allclose(read_bag_poses(bag, "/pose", "velo").poses, expected, atol=1e-12)
+    from_topic = read_bag_poses(bag, "/pose", "velo")
+    np.testing.assert_allclose(from_topic.poses, expected, atol=1e-12)
+    assert tf.world == from_topic.world == "world" and from_topic.source == "bag topic /pose"
     with pytest.raises(TrajectoryError, match="no /tf transform has the child frame 'odom'; child frames: base_link"):
         read_bag_poses(bag, "/tf", "odom")
     with pytest.raises(TrajectoryError, match="no /tf_static chain from 'velo' to the clouds' frame 'camera'"):

@@ -1,4 +1,5 @@
-"""PCD x, y, z for :func:`dbenet_core.io.read_points`, read here whatever the ``DATA`` kind.
+"""PCD x, y, z for :func:`dbenet_core.io.read_points`, read here whatever the ``DATA`` kind, and
+written (:func:`write_pcd`: binary, x y z float64, so map or UTM coordinates keep sub-mm precision).
 
 The header is checked whole (Open3D can crash on a malformed one; WIDTH x HEIGHT must be POINTS),
 then the data is read with its size checked against the header: ``ascii`` lines, ``binary``
@@ -56,6 +57,19 @@ def read_pcd(path: Path) -> np.ndarray:
     starts = np.cumsum([0] + field_bytes) * count  # field i: its count x COUNT values, one after the other
     return np.stack([np.frombuffer(raw, "<" + codes[field], count * counts[field], int(starts[field]))[:: counts[field]]
                      for field in axes], axis=1).astype(np.float64)
+
+
+def write_pcd(path: Path, points: np.ndarray) -> None:
+    """Write ``[N, 3]`` points (metres) as a binary PCD v0.7 of fields x y z, ``TYPE F`` ``SIZE 8``
+    (float64: read back bit for bit by :func:`read_pcd` and by Open3D's tensor reader
+    ``open3d.t.io.read_point_cloud``; Open3D's legacy ``open3d.io`` reader (0.20) reads such
+    fields as zeros, and PCL's ``PointXYZ`` expects float32)."""
+    xyz = np.ascontiguousarray(np.asarray(points, dtype="<f8").reshape(-1, 3))
+    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\n"
+              f"COUNT 1 1 1\nWIDTH {len(xyz)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(xyz)}\nDATA binary\n")
+    with Path(path).open("wb") as handle:
+        handle.write(header.encode("ascii"))
+        handle.write(xyz.tobytes())
 
 
 def _decompressed_data(path: Path, header_size: int, count: int, point_size: int) -> bytes:

@@ -149,6 +149,17 @@ def test_a_pair_in_utm_coordinates_read_from_ply_and_pcd_registers_as_near_the_o
         assert far.accepted and rotation_error < 1e-3 and translation_error < 1e-3, (suffix, rotation_error, translation_error)
 
 
+def test_write_pcd_keeps_utm_coordinates_bit_for_bit_and_open3d_tensor_io_reads_them(tmp_path):
+    import open3d as o3d
+
+    from dbenet_core.io_pcd import write_pcd as write_float64_pcd
+
+    points = np.random.default_rng(0).uniform(-50, 50, (500, 3)) + [5.0e5, 5.0e6, 100.0]
+    write_float64_pcd(tmp_path / "map.pcd", points)
+    assert np.array_equal(read_points(tmp_path / "map.pcd"), points)
+    assert np.array_equal(o3d.t.io.read_point_cloud(str(tmp_path / "map.pcd")).point.positions.numpy(), points)
+
+
 @pytest.mark.parametrize("fmt", ["binary_little_endian", "ascii"])
 @pytest.mark.parametrize("note_after", ["z", "x"])
 def test_a_comment_between_ply_vertex_properties_does_not_end_them(tmp_path, fmt, note_after):

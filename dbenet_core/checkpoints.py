@@ -31,6 +31,7 @@ from safetensors.torch import load_file, save_file
 
 from dbenet_core import __version__
 from dbenet_core.errors import InputError
+from dbenet_core.json_files import read_format_json
 from dbenet_core.model.config import ModelConfig, ModelConfigError
 from dbenet_core.model.dbenet import FCGF, build_model
 
@@ -100,17 +101,9 @@ def save_checkpoint(
 
 
 def _read_metadata(json_path: Path) -> dict[str, Any]:
-    try:
-        meta = json.loads(json_path.read_text())
-    except FileNotFoundError:
-        raise CheckpointError(f"checkpoint metadata {json_path} not found (expected next to the .safetensors)") from None
-    except json.JSONDecodeError as error:
-        raise CheckpointError(f"checkpoint metadata {json_path} is not valid JSON: {error}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-        raise CheckpointError(f"{json_path} is not a {FORMAT_NAME} metadata file")
-    if meta.get("version") != FORMAT_VERSION:
-        raise CheckpointError(f"{json_path} has format version {meta.get('version')}; this build reads {FORMAT_VERSION}")
-    return meta
+    if not json_path.is_file():
+        raise CheckpointError(f"checkpoint metadata {json_path} not found (expected next to the .safetensors)")
+    return read_format_json(json_path, FORMAT_NAME, FORMAT_VERSION, CheckpointError)
 
 
 def read_provenance(name_or_path: str | Path) -> dict[str, Any]:
@@ -119,10 +112,10 @@ def read_provenance(name_or_path: str | Path) -> dict[str, Any]:
     return _read_metadata(_paths(stem)[1]).get("provenance", {})
 
 
-def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> FCGF:
-    """The network of a shipped model name (``indoor``, ``outdoor``) or of a checkpoint path, in eval
-    mode on ``device``. Raises :class:`CheckpointError` for an unknown or unavailable device."""
-    device = validate_device(device)
+def model_files(name_or_path: str | Path) -> tuple[Path, Path]:
+    """The (``.safetensors`` weights, ``.json`` metadata) files of a shipped model name (``indoor``,
+    ``outdoor``: in :data:`WEIGHTS_DIR`) or of a checkpoint path (with or without its suffix), as
+    :func:`load_model` reads them. Raises :class:`CheckpointError` when the weights file is absent."""
     if str(name_or_path) in SHIPPED_MODELS:
         weights_path, json_path = _paths(WEIGHTS_DIR / str(name_or_path))
         if not weights_path.is_file():
@@ -134,6 +127,14 @@ def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> 
         weights_path, json_path = _paths(name_or_path)
         if not weights_path.is_file():
             raise CheckpointError(f"checkpoint weights {weights_path} not found; shipped names are {SHIPPED_MODELS}")
+    return weights_path, json_path
+
+
+def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> FCGF:
+    """The network of a shipped model name (``indoor``, ``outdoor``) or of a checkpoint path, in eval
+    mode on ``device``. Raises :class:`CheckpointError` for an unknown or unavailable device."""
+    device = validate_device(device)
+    weights_path, json_path = model_files(name_or_path)
     meta = _read_metadata(json_path)
     try:
         model = build_model(ModelConfig.from_dict(meta["config"]))

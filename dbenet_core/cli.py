@@ -1,4 +1,4 @@
-"""The ``dbenet`` command line: ``register``, ``eval 3dmatch|kitti|pairs|real``, ``train``, ``synth``, ``adapt``.
+"""The ``dbenet`` command line: ``register``, ``eval 3dmatch|kitti|pairs|real``, ``map``, ``train``, ``synth``, ``adapt``.
 
 Thin: parse, call the library, print. Exit codes of ``register``: 0 accepted, 1 rejected (the
 reason is printed), 2 unusable input (one-line reason on stderr). ``train`` and ``synth`` live in
@@ -24,6 +24,7 @@ from dbenet_core import yardstick
 from dbenet_core.config import (PRESETS, ConfigError, DescriptorName, PresetChoice, RegistrationConfig, choose_preset,
                                  preset, with_voxel_size)
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
+from dbenet_core.localization import DEFAULT_MAP_VOXEL
 from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 
 if TYPE_CHECKING:
@@ -114,6 +115,26 @@ def build_parser() -> argparse.ArgumentParser:
     real = evaluation.add_parser("real", help="the real-data yardstick: dbenet next to FPFH on real pairs at random poses")
     yardstick.add_arguments(real)
     real.set_defaults(handler=_eval_real)
+
+    mapping = commands.add_parser("map", help="build a prior map from a bag: map.pcd, trajectory_tum.txt, map.png "
+                                  "(docs/LOCALIZATION.md)")
+    mapping.add_argument("bag", help="rosbag2 folder (sqlite3 / mcap) or ROS 1 .bag")
+    mapping.add_argument("--out", required=True, help="map folder (created; see --overwrite)")
+    mapping.add_argument("--overwrite", action="store_true", help="replace the map of a folder that holds one")
+    mapping.add_argument("--topic", help="PointCloud2 topic (default: the bag's first by name)")
+    pose_source = mapping.add_mutually_exclusive_group()
+    pose_source.add_argument("--pose-topic", help="the bag's pose topic (PoseStamped, PoseWithCovarianceStamped, "
+                             "Odometry, TFMessage): the clouds' frame's pose, interpolated at each cloud's stamp")
+    pose_source.add_argument("--poses", help="TUM file (interpolated at the cloud stamps) or KITTI file (one pose "
+                             "per cloud); default: the project's own odometry")
+    mapping.add_argument("--voxel", type=_positive_float, default=DEFAULT_MAP_VOXEL,
+                         help=f"map voxel size in metres (default {DEFAULT_MAP_VOXEL:g})")
+    mapping.add_argument("--preset", choices=sorted(PRESETS), default="outdoor",
+                         help="registration preset of the odometry and the range crop (default: outdoor)")
+    mapping.add_argument("--descriptor", choices=get_args(DescriptorName), help="default: the preset's (dbenet)")
+    mapping.add_argument("--model", help="shipped model name or checkpoint path (default: the preset's)")
+    mapping.add_argument("--no-progress", action="store_true", help="no progress bars")
+    mapping.set_defaults(handler=_map)
 
     for name, (_, description) in LAZY_SUBCOMMANDS.items():
         commands.add_parser(name, help=f"{description} (see 'dbenet {name} --help')", add_help=False)
@@ -290,6 +311,26 @@ def _eval_kitti(args: argparse.Namespace) -> int:
 
 def _eval_real(args: argparse.Namespace) -> int:
     yardstick.run(args)
+    return EXIT_ACCEPTED
+
+
+def _map(args: argparse.Namespace) -> int:
+    from dbenet_core.localization import build_map, check_map_folder, write_map
+    from dbenet_core.trajectory import read_trajectory
+
+    out = check_map_folder(args.out, args.overwrite)
+    config = preset(args.preset)
+    config = config.replace(descriptor=dataclasses.replace(
+        config.descriptor, **_given(("name", args.descriptor), ("model", args.model))))
+    poses = None if args.poses is None else read_trajectory(args.poses)
+    build = build_map(args.bag, config, topic=args.topic, poses=poses, pose_topic=args.pose_topic, voxel=args.voxel,
+                      progress=not args.no_progress)
+    write_map(out, build)
+    for note in build.notes:
+        print(f"dbenet map: warning: {note}", file=sys.stderr)
+    print(f"dbenet map: {len(build.points)} points ({build.voxel:g} m voxels, frame {build.frame}) from "
+          f"{len(build.trajectory)} of {build.clouds_read} clouds of {build.topic}, poses: {build.pose_source}; "
+          f"{build.seconds:.1f} s; map in {out}")
     return EXIT_ACCEPTED
 
 

@@ -130,9 +130,14 @@ def build_parser() -> argparse.ArgumentParser:
     mapping.add_argument("--voxel", type=_positive_float, default=DEFAULT_MAP_VOXEL,
                          help=f"map voxel size in metres (default {DEFAULT_MAP_VOXEL:g})")
     mapping.add_argument("--preset", choices=sorted(PRESETS), default="outdoor",
-                         help="registration preset of the odometry and the range crop (default: outdoor)")
+                         help="registration preset of the odometry, the range crop and --describe (default: outdoor)")
     mapping.add_argument("--descriptor", choices=get_args(DescriptorName), help="default: the preset's (dbenet)")
     mapping.add_argument("--model", help="shipped model name or checkpoint path (default: the preset's)")
+    mapping.add_argument("--describe", action="store_true",
+                         help="also describe the submaps and cache them beside the map (what localisation loads)")
+    mapping.add_argument("--submap-spacing", type=_positive_float,
+                         help="metres between submap keyframes (default: SubmapLayout's, docs/LOCALIZATION.md)")
+    mapping.add_argument("--submap-radius", type=_positive_float, help="submap radius in metres (default: SubmapLayout's)")
     mapping.add_argument("--no-progress", action="store_true", help="no progress bars")
     mapping.set_defaults(handler=_map)
 
@@ -315,10 +320,12 @@ def _eval_real(args: argparse.Namespace) -> int:
 
 
 def _map(args: argparse.Namespace) -> int:
-    from dbenet_core.localization import build_map, check_map_folder, write_map
+    from dbenet_core.localization import (SubmapLayout, build_map, check_map_folder, describe_submaps, read_map,
+                                          write_map)
     from dbenet_core.trajectory import read_trajectory
 
     out = check_map_folder(args.out, args.overwrite)
+    layout = SubmapLayout(**_given(("spacing", args.submap_spacing), ("radius", args.submap_radius)))
     config = preset(args.preset)
     config = config.replace(descriptor=dataclasses.replace(
         config.descriptor, **_given(("name", args.descriptor), ("model", args.model))))
@@ -331,6 +338,11 @@ def _map(args: argparse.Namespace) -> int:
     print(f"dbenet map: {len(build.points)} points ({build.voxel:g} m voxels, frame {build.frame}) from "
           f"{len(build.trajectory)} of {build.clouds_read} clouds of {build.topic}, poses: {build.pose_source}; "
           f"{build.seconds:.1f} s; map in {out}")
+    if args.describe:
+        described = describe_submaps(read_map(out), config, layout=layout, progress=not args.no_progress)
+        done = "read from" if described.cache_hit else "described, cached in" if described.cached else "described, not cached in"
+        print(f"dbenet map: {len(described.submaps)} submaps ({config.descriptor.name}) {done} {described.cache_path} "
+              f"in {described.seconds:.1f} s")
     return EXIT_ACCEPTED
 
 

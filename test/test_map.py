@@ -1,11 +1,12 @@
 """``dbenet map`` and the prior-map library: the voxel map from a pose file, a pose topic and the
-odometry, map.pcd in float64, the trajectory and the PNG, bounded growth on revisits, and bad
-input. Real rosbag2 bags written with rosbags; FPFH only (no network)."""
+odometry, map.pcd in float64, the trajectory and the PNG, bounded growth on revisits, the submap
+description cache, and bad input. Real rosbag2 bags written with rosbags; FPFH only (no network)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,12 +14,14 @@ import pytest
 
 from bag_helpers import write_clouds_bag
 from dbenet_core.cli import main as dbenet
-from dbenet_core.config import preset
+from dbenet_core.config import preset, with_voxel_size
 from dbenet_core.datasets.kitti import write_poses
 from dbenet_core.geometry import invert_transform
 from dbenet_core.io import read_points
-from dbenet_core.localization import MapError, PriorMap, build_map, read_map, write_map
+from dbenet_core.localization import (MapError, PriorMap, SubmapLayout, build_map, describe_submaps, read_map,
+                                      write_map)
 from dbenet_core.localization import voxel_grid
+from dbenet_core.localization.submap_cache import CACHE_NPZ, cache_key
 from dbenet_core.localization.voxel_grid import VoxelGrid
 from dbenet_core.synthetic import generate_drive
 from dbenet_core.trajectory import Trajectory, read_trajectory, write_tum
@@ -26,6 +29,7 @@ from dbenet_core.trajectory import Trajectory, read_trajectory, write_tum
 SCANS = 6
 VOXEL = 0.2
 OFFSET = np.array([5e5, 5e6, 100.0])  # a UTM-sized map frame
+LAYOUT = SubmapLayout(spacing=1.5, radius=20.0)  # 3 submaps along the 4 m drive
 
 
 def fpfh_outdoor():
@@ -197,12 +201,77 @@ def copy_map(source: Path, target: Path) -> Path:
     return target
 
 
-def test_a_map_made_elsewhere_reads_without_a_trajectory(tmp_path) -> None:
+def test_the_submap_description_is_cached_beside_the_map(tmp_path, map_dir) -> None:
+    folder = copy_map(map_dir, tmp_path / "map")
+    config = fpfh_outdoor()
+    first = describe_submaps(read_map(folder), config, layout=LAYOUT)
+    assert not first.cache_hit and first.cached and first.cache_path == folder / CACHE_NPZ
+    assert len(first.submaps) == 3 and [s.index for s in first.submaps] == [0, 1, 2]
+    for submap in first.submaps:
+        assert submap.radius == LAYOUT.radius and submap.num_points > 1000
+        assert len(submap.features.keypoints) == len(submap.features.descriptors) > 100
+    started = time.perf_counter()
+    second = describe_submaps(read_map(folder), config, layout=LAYOUT)
+    assert second.cache_hit and time.perf_counter() - started < first.seconds / 3
+    for cached, described in zip(second.submaps, first.submaps):
+        assert np.array_equal(cached.pose, described.pose) and cached.stamp_ns == described.stamp_ns
+        assert np.array_equal(cached.features.keypoints, described.features.keypoints)
+        assert np.array_equal(cached.features.descriptors, described.features.descriptors)
+    with np.load(folder / CACHE_NPZ, allow_pickle=False) as arrays:
+        assert all(arrays[name].dtype != object for name in arrays.files)
+    assert not describe_submaps(read_map(folder), with_voxel_size(config, 0.5), layout=LAYOUT).cache_hit
+    assert not describe_submaps(read_map(folder), config, layout=SubmapLayout(spacing=3.0, radius=20.0)).cache_hit
+
+
+def test_a_changed_map_or_a_damaged_cache_is_described_again(tmp_path, map_dir) -> None:
+    folder = copy_map(map_dir, tmp_path / "map")
+    config = fpfh_outdoor()
+    assert not describe_submaps(read_map(folder), config, layout=LAYOUT).cache_hit
+    (folder / CACHE_NPZ).write_bytes(b"not a zip")
+    assert not describe_submaps(read_map(folder), config, layout=LAYOUT).cache_hit
+    assert describe_submaps(read_map(folder), config, layout=LAYOUT).cache_hit
+    from dbenet_core.io_pcd import write_pcd
+
+    points = read_map(folder).points
+    write_pcd(folder / "map.pcd", points[: len(points) - 10])
+    assert not describe_submaps(read_map(folder), config, layout=LAYOUT).cache_hit
+
+
+def test_map_describe_caches_the_submaps_for_the_next_run(tmp_path, drive_bag, tum_poses, capsys) -> None:
+    arguments = ["map", str(drive_bag), "--out", str(tmp_path / "map"), "--poses", str(tum_poses), "--descriptor",
+                 "fpfh", "--describe", "--submap-spacing", "1.5", "--submap-radius", "20", "--no-progress"]
+    assert dbenet(arguments) == 0
+    assert "3 submaps (fpfh) described, cached in" in capsys.readouterr().out
+    assert dbenet([*arguments, "--overwrite"]) == 0  # the same map, byte for byte: the cache holds
+    assert "3 submaps (fpfh) read from" in capsys.readouterr().out
+    assert dbenet([*arguments, "--overwrite", "--submap-radius", "0.5"]) == 2
+    assert "radius > spacing / 2" in capsys.readouterr().err
+
+
+def test_the_cache_key_follows_the_model_files(tmp_path, map_dir) -> None:
+    weights, metadata = tmp_path / "model.safetensors", tmp_path / "model.json"
+    weights.write_bytes(b"weights v1")
+    metadata.write_text("{}")
+    config = preset("outdoor")
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(tmp_path / "model")))
+    prior_map = read_map(map_dir)
+    before = cache_key(prior_map, config, LAYOUT)
+    weights.write_bytes(b"weights v2")
+    after = cache_key(prior_map, config, LAYOUT)
+    assert before["model_sha256"]["weights"] != after["model_sha256"]["weights"]
+    assert before["model_sha256"]["metadata"] == after["model_sha256"]["metadata"]
+    threads = config.replace(descriptor=dataclasses.replace(config.descriptor, threads=1))
+    assert cache_key(prior_map, threads, LAYOUT) == after  # the thread count does not change the description
+
+
+def test_a_map_made_elsewhere_reads_but_has_no_submaps(tmp_path) -> None:
     from dbenet_core.io_pcd import write_pcd
 
     write_pcd(tmp_path / "other.pcd", np.random.default_rng(0).uniform(0, 10, (100, 3)) + OFFSET)
     prior_map = read_map(tmp_path / "other.pcd")
     assert isinstance(prior_map, PriorMap) and prior_map.frame == "map" and prior_map.trajectory is None
+    with pytest.raises(MapError, match="no trajectory_tum.txt"):
+        describe_submaps(prior_map, fpfh_outdoor())
 
 
 def run_map(arguments: list[str], capsys) -> tuple[int, str]:

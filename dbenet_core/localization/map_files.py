@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,7 @@ from dbenet_core.localization.errors import MapError
 from dbenet_core.localization.map_build import DEFAULT_MAP_FRAME, MapBuild
 from dbenet_core.localization.map_figure import plot_map
 from dbenet_core.trajectory import Trajectory, read_trajectory, write_tum
+from dbenet_core.training.provenance import sha256_of_file
 
 MAP_PCD, TRAJECTORY_TUM, MAP_JSON, MAP_PNG = "map.pcd", "trajectory_tum.txt", "map.json", "map.png"
 MAP_FILES = (MAP_PCD, TRAJECTORY_TUM, MAP_JSON, MAP_PNG)
@@ -48,6 +50,22 @@ class PriorMap:
     trajectory: Trajectory | None
     path: Path
     metadata: dict[str, Any] = field(default_factory=dict)
+
+    @cached_property
+    def sha256(self) -> str:
+        """Hex SHA-256 of map.pcd's bytes (what the submap cache is keyed by)."""
+        return sha256_of_file(self.path)
+
+    @cached_property
+    def tree(self):
+        """A KD-tree (scipy cKDTree) of :attr:`points`, built at first use."""
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.points)
+
+    def near(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        """Sorted indices of the map points within ``radius`` m of ``centre`` [3] (map frame)."""
+        return np.sort(np.asarray(self.tree.query_ball_point(np.asarray(centre, dtype=np.float64), radius), dtype=np.int64))
 
 
 def check_map_folder(out_dir: Path | str, overwrite: bool = False) -> Path:

@@ -150,33 +150,44 @@ class RefineConfig:
 
 @dataclass
 class GateConfig:
-    """Acceptance gates; a registration failing any of them is not accepted.
+    """Acceptance gates (:func:`dbenet_core.gates.check_gates`); a registration failing any of
+    them is not accepted. Counts are of keypoints and correspondences; the overlap is a fraction.
 
-    ``max_inlier_rmse_factor`` x voxel is the largest accepted inlier RMSE in metres. It only
-    rejects anything when it is below the inlier distance the RMSE is measured at (RANSAC or ICP
-    distance): residuals of a wrong alignment spread evenly over that ball give an RMSE of about
-    0.77 of the distance, a correct one about half (docs/PRESETS.md).
-    ``max_ambiguity``, when finite, runs a second RANSAC for the strongest pose that differs from
-    the estimate (:func:`dbenet_core.ransac.second_mode_inliers`) and rejects the estimate when that
-    pose has more than this fraction of its inliers: a corridor or a row of identical shelves
-    aligns in two places, and picking one of them is a guess. 0.5 (a second pose with half the
-    support) was set before measuring; ``math.inf`` skips the second search (docs/PRESETS.md).
-    With a prior (sequential mode) it does not apply: the prior picks the mode, and the jump gates
-    bound how far from it an estimate may be.
-    ``max_translation`` (metres) and ``max_rotation_deg`` bound the jump relative to a prior
-    motion (sequential mode); without a prior (a pair) they do not apply.
+    ``min_inliers`` correspondences within the RANSAC distance accept an estimate on their own.
+    Fewer, down to ``min_inliers_with_overlap`` (no effect above ``min_inliers``), are enough when the refined estimate overlaps the
+    clouds: at least ``min_overlap`` of the source keypoints (and ``min_overlap_points`` of them)
+    land within the inlier distance of a target keypoint, and the ambiguity was measured (pairs,
+    not sequential mode). Wide baselines leave few descriptor matches but a large overlap.
+    ``min_fitness`` is the smallest overlap accepted at all.
+    ``max_inlier_rmse_factor`` x voxel is the largest accepted inlier RMSE in metres; it rejects
+    anything only when below the inlier distance the RMSE is measured at.
+    ``max_ambiguity``, when finite, searches for the strongest pose that differs from the estimate
+    (:func:`dbenet_core.ransac.second_mode`), refines it, and rejects the estimate when that pose
+    overlaps the clouds more than this fraction of the estimate's overlap; when it overlaps them
+    more than the estimate, it becomes the estimate. ``math.inf`` skips the search. A prior
+    (sequential mode) picks the mode instead; ``max_translation`` (metres) and ``max_rotation_deg``
+    then bound the jump from it. docs/PRESETS.md has how each value was set.
     """
 
     min_inliers: int = 30
+    min_inliers_with_overlap: int = 30
+    min_overlap: float = 0.3
+    min_overlap_points: int = 300
     min_fitness: float = 0.05
     max_inlier_rmse_factor: float = 1.0
-    max_ambiguity: float = 0.5
+    max_ambiguity: float = 0.85
     max_translation: float = math.inf
     max_rotation_deg: float = math.inf
 
     def __post_init__(self) -> None:
         if not self.max_ambiguity > 0.0:
             raise ConfigError(f"gates.max_ambiguity must be positive (math.inf: not measured), got {self.max_ambiguity!r}")
+        for name in ("min_inliers", "min_inliers_with_overlap", "min_overlap_points"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"gates.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("min_overlap", "min_fitness"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"gates.{name} must be a fraction in [0, 1], got {getattr(self, name)!r}")
 
 
 @dataclass
@@ -345,7 +356,7 @@ def outdoor() -> RegistrationConfig:
         descriptor=DescriptorConfig(model="outdoor"),
         ransac=RansacConfig(distance_factor=1.0, ransac_n=4),
         refine=RefineConfig(method="point_to_plane"),
-        gates=GateConfig(max_inlier_rmse_factor=0.7),
+        gates=GateConfig(max_inlier_rmse_factor=0.7, min_inliers_with_overlap=25),
     )
 
 

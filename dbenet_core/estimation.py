@@ -27,6 +27,32 @@ then capped, variance) instead of failing."""
 
 
 @dataclass
+class Fit:
+    """A pose ``T_target_source`` (4 x 4) and its evidence on the keypoint clouds: ``fitness`` (the
+    fraction of source keypoints with a target keypoint within the ICP distance when refined, the
+    RANSAC distance when not), the RMSE (m) of those pairs, which correspondences it maps within
+    the RANSAC distance (``inlier_mask`` ``[K]``), and the covariance's inputs: the 6x6 information
+    (x, y, z, roll, pitch, yaw), the number of points behind it and their residual RMS ``sigma`` (m)."""
+
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    inlier_mask: np.ndarray
+    information: np.ndarray
+    constraining: int
+    sigma: float
+
+    @property
+    def num_inliers(self) -> int:
+        """Correspondences the pose maps within the RANSAC distance."""
+        return int(self.inlier_mask.sum())
+
+    def covariance(self) -> np.ndarray:
+        """6x6 covariance (m^2, rad^2) of a small motion applied in the target frame (:func:`covariance_from_information`)."""
+        return covariance_from_information(self.information, self.sigma, self.constraining)
+
+
+@dataclass
 class RefineEstimate:
     """ICP result: transform, fitness (fraction of source points with a target point within the
     ICP distance), inlier RMSE (m), and the 6x6 information matrix in (x, y, z, roll, pitch, yaw) order."""
@@ -64,12 +90,40 @@ def evaluate(source_points: np.ndarray, target_points: np.ndarray, transformatio
     return float(result.fitness), float(result.inlier_rmse)
 
 
+def fit_pose(source_points: np.ndarray, target_points: np.ndarray, source_matched: np.ndarray, target_matched: np.ndarray,
+             guesses: list[np.ndarray], config: RegistrationConfig) -> Fit:
+    """The :class:`Fit` of a pose between ``[N, 3]`` source and ``[M, 3]`` target keypoints (metres)
+    whose ``[K, 3]`` matched rows are ``source_matched`` / ``target_matched``: point-to-plane ICP from
+    each guess (the best run kept) when ``refine.method`` asks for it, else the first guess as it is,
+    judged at the RANSAC distance with the point-to-point information of its inlier correspondences."""
+    distance = config.ransac_distance
+    if config.refine.method == "point_to_plane":
+        refined = refine_point_to_plane(source_points, target_points, guesses, config)
+        mask = inlier_mask(source_matched, target_matched, refined.transformation, distance)
+        return Fit(refined.transformation, refined.fitness, refined.inlier_rmse, mask, refined.information,
+                   int(refined.fitness * len(source_points)), refined.inlier_rmse)
+    transformation = np.asarray(guesses[0], dtype=np.float64)
+    mask = inlier_mask(source_matched, target_matched, transformation, distance)
+    fitness, rmse = evaluate(source_points, target_points, transformation, distance)
+    sigma = root_mean_square(residuals(source_matched[mask], target_matched[mask], transformation))
+    return Fit(transformation, fitness, rmse, mask, point_to_point_information(target_matched[mask]), int(mask.sum()), sigma)
+
+
 def refine_point_to_plane(
     source_points: np.ndarray, target_points: np.ndarray, initial_guesses: list[np.ndarray], config: RegistrationConfig
 ) -> RefineEstimate:
-    """Point-to-plane ICP of the source cloud onto the target cloud (target normals estimated at
-    ``refine.normal_radius_factor`` x voxel) from each initial guess; keeps the run with the highest
-    fitness (ties: lower RMSE). The information matrix is Open3D's
+    """Point-to-plane ICP of the source cloud onto the target cloud from each initial guess
+    (:func:`refine_each`); keeps the run with the highest fitness (ties: lower RMSE)."""
+    runs = refine_each(source_points, target_points, initial_guesses, config)
+    return max(runs, key=lambda run: (run.fitness, -run.inlier_rmse))
+
+
+def refine_each(
+    source_points: np.ndarray, target_points: np.ndarray, initial_guesses: list[np.ndarray], config: RegistrationConfig
+) -> list[RefineEstimate]:
+    """Point-to-plane ICP of ``[N, 3]`` source points onto ``[M, 3]`` target points (metres; target
+    normals estimated once at ``refine.normal_radius_factor`` x voxel) from each 4 x 4 initial
+    guess ``T_target_source``, one result per guess. The information matrix is Open3D's
     ``get_information_matrix_from_point_clouds`` at the ICP distance, reordered to (x, y, z, roll, pitch, yaw)."""
     import open3d as o3d
 
@@ -78,17 +132,17 @@ def refine_point_to_plane(
     source_cloud, target_cloud = to_open3d(source_points), to_open3d(target_points)
     estimate_normals(target_cloud, config.refine.normal_radius_factor * config.voxel_size, config.refine.normal_max_nn)
     criteria = registration.ICPConvergenceCriteria(max_iteration=config.refine.max_iterations)
-    runs = [
-        registration.registration_icp(
+    runs = []
+    for guess in initial_guesses:
+        run = registration.registration_icp(
             source_cloud, target_cloud, distance, guess, registration.TransformationEstimationPointToPlane(), criteria
         )
-        for guess in initial_guesses
-    ]
-    best = max(runs, key=lambda run: (run.fitness, -run.inlier_rmse))
-    information = registration.get_information_matrix_from_point_clouds(
-        source_cloud, target_cloud, distance, best.transformation
-    )
-    return RefineEstimate(np.array(best.transformation), float(best.fitness), float(best.inlier_rmse), open3d_to_xyzrpy(information))
+        information = registration.get_information_matrix_from_point_clouds(
+            source_cloud, target_cloud, distance, run.transformation
+        )
+        runs.append(RefineEstimate(np.array(run.transformation), float(run.fitness), float(run.inlier_rmse),
+                                   open3d_to_xyzrpy(information)))
+    return runs
 
 
 def open3d_to_xyzrpy(information: np.ndarray) -> np.ndarray:

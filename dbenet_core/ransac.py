@@ -31,7 +31,7 @@ SCORE_ELEMENTS = 1 << 21
 """Hypothesis x correspondence residuals scored at once (8 MiB of float32)."""
 SECOND_MODE_SEPARATION = 3.0
 """x the inlier distance: how far the best pose must miss a correspondence for
-:func:`second_mode_inliers` to count it toward a different pose."""
+:func:`second_mode` to count it toward a different pose."""
 
 
 @dataclass
@@ -75,22 +75,22 @@ def ransac(source_points: np.ndarray, target_points: np.ndarray, config: Registr
                           iterations >= needed)
 
 
-def second_mode_inliers(source_points: np.ndarray, target_points: np.ndarray, best: np.ndarray,
-                        config: RegistrationConfig, iterations: int) -> int:
-    """Inliers of the strongest pose that differs from ``best`` (4 x 4 ``T_target_source``): RANSAC
-    with the same settings and at most ``iterations`` samples over the correspondences ``[N, 3]``
-    that ``best`` misses by more than :data:`SECOND_MODE_SEPARATION` x the inlier distance, so
-    every hypothesis it scores moves its sampled points at least twice that distance away from
-    ``best``. A repeated structure (a corridor, a row of pillars) shows as a second mode almost as
-    strong as the first; a unique alignment leaves only chance agreements. 0 when fewer than
-    ``ransac_n`` correspondences remain."""
+def second_mode(source_points: np.ndarray, target_points: np.ndarray, best: np.ndarray,
+                config: RegistrationConfig, iterations: int) -> tuple[np.ndarray | None, int]:
+    """The strongest pose that differs from ``best`` (4 x 4 ``T_target_source``) and its
+    correspondence inliers: RANSAC with the same settings and at most ``iterations`` samples over
+    the correspondences ``[N, 3]`` that ``best`` misses by more than :data:`SECOND_MODE_SEPARATION`
+    x the inlier distance, so every hypothesis it scores moves its sampled points at least twice
+    that distance away from ``best``. A repeated structure (a corridor, a row of pillars) shows as a
+    second mode almost as strong as the first; a unique alignment leaves only chance agreements.
+    ``(None, 0)`` when fewer than ``ransac_n`` correspondences remain or no hypothesis passes."""
     distance = config.ransac_distance
     remote = residuals(source_points, target_points, best) > SECOND_MODE_SEPARATION * distance
     if remote.sum() < config.ransac.ransac_n:
-        return 0
+        return None, 0
     source, target = _as_tensors(source_points[remote], target_points[remote], config.ransac.ransac_n)
-    _, score, _, _ = _search(source, target, config, max(1, iterations))
-    return max(score[0], 0)
+    transform, score, _, _ = _search(source, target, config, max(1, iterations))
+    return (transform, score[0]) if score[0] > 0 else (None, 0)
 
 
 def _as_tensors(source_points: np.ndarray, target_points: np.ndarray, ransac_n: int) -> tuple[torch.Tensor, torch.Tensor]:

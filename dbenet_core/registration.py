@@ -6,7 +6,7 @@ Frames: ``T_target_source`` maps source points into the target frame; metres, se
 Figures of a result: ``fitness`` and ``inlier_rmse`` are Open3D's evaluation of the final transform
 on the keypoint clouds (the descriptor's voxel-downsampled points), i.e. the fraction of source
 keypoints with a target keypoint within the RANSAC distance (ICP distance when refined) and the
-RMSE of those pairs; ``num_inliers`` counts the matched correspondences that the final transform
+RMSE of those pairs (the overlap the gates judge); ``num_inliers`` counts the matched correspondences that the final transform
 maps within the RANSAC distance. ``covariance`` is ``sigma^2 H^-1`` with ``H`` the information
 matrix of the refinement (Open3D ``get_information_matrix_from_point_clouds``) and sigma the ICP
 inlier RMSE when ICP ran, else the point-to-point information of the RANSAC inlier
@@ -25,20 +25,13 @@ import numpy as np
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.errors import InputError
-from dbenet_core.estimation import (
-    covariance_from_information,
-    evaluate,
-    inlier_mask,
-    point_to_point_information,
-    refine_point_to_plane,
-    residuals,
-    root_mean_square,
-)
+from dbenet_core.estimation import covariance_from_information, fit_pose
 from dbenet_core.features import describe
-from dbenet_core.gates import check_ambiguity, check_gates
+from dbenet_core.gates import Evidence, check_gates
 from dbenet_core.geometry import change_frame, crop_range, estimate_viewpoint, make_transform, random_sample_indices
 from dbenet_core.matching import correspondences
-from dbenet_core.ransac import ransac, second_mode_inliers
+from dbenet_core.modes import strongest_mode
+from dbenet_core.ransac import ransac
 
 
 class RegistrationError(InputError):
@@ -64,9 +57,9 @@ class RegistrationResult:
     cloud (metres, that cloud's own frame); ``correspondences`` ``[K, 2]`` int64 holds the matched
     ``(source row, target row)`` pairs into them, as Open3D's ``correspondence_set``, and
     ``inlier_mask`` ``[K]`` says which of them the final transform maps within the RANSAC distance.
-    ``ambiguity`` is the inliers of the strongest different pose over ``num_inliers``
-    (:func:`dbenet_core.ransac.second_mode_inliers`), measured only without a prior, for an
-    estimate that passed the other gates, and when ``gates.max_ambiguity`` is finite; else 0.
+    ``ambiguity`` is the fitness of the strongest different pose, fitted like the estimate, over
+    the estimate's (:func:`dbenet_core.gates.check_gates`), measured only without a prior and when
+    ``gates.max_ambiguity`` is finite; else 0.
     """
 
     transformation: np.ndarray
@@ -84,6 +77,11 @@ class RegistrationResult:
     ransac_iterations: int = 0
     ransac_converged: bool = False
     ambiguity: float = 0.0
+
+    @property
+    def overlap_points(self) -> int:
+        """Source keypoints within the inlier distance of a target keypoint: ``fitness`` x M."""
+        return int(round(self.fitness * len(self.source_keypoints)))
 
     @property
     def num_correspondences(self) -> int:
@@ -104,6 +102,7 @@ class RegistrationResult:
             "inlier_rmse": self.inlier_rmse,
             "num_correspondences": self.num_correspondences,
             "num_inliers": self.num_inliers,
+            "overlap_points": self.overlap_points,
             "covariance": self.covariance.tolist(),
             "timings": dict(self.timings),
             "ransac_iterations": self.ransac_iterations,
@@ -254,49 +253,39 @@ def register_features(
     timings["ransac"] = time.perf_counter() - stage
 
     stage = time.perf_counter()
-    if config.refine.method == "point_to_plane":
-        prior_local = _translation(-target_origin) @ fallback @ _translation(source_origin)
-        guesses = [estimate.transformation] + ([prior_local] if prior is not None else [])
-        refined = refine_point_to_plane(source_local, target_local, guesses, config)
-        local, fitness, rmse = refined.transformation, refined.fitness, refined.inlier_rmse
-        mask = inlier_mask(source_matched, target_matched, local, config.ransac_distance)
-        information, constraining = refined.information, int(refined.fitness * len(source_keypoints))
-        sigma = rmse
-    else:
-        local, mask = estimate.transformation, estimate.inlier_mask
-        fitness, rmse = evaluate(source_local, target_local, local, config.ransac_distance)
-        information, constraining = point_to_point_information(target_matched[mask]), int(mask.sum())
-        sigma = root_mean_square(residuals(source_matched[mask], target_matched[mask], local))
+    prior_local = _translation(-target_origin) @ fallback @ _translation(source_origin)
+    guesses = [estimate.transformation] + ([prior_local] if prior is not None else [])
+    fit = fit_pose(source_local, target_local, source_matched, target_matched, guesses, config)
+    timings["refine"] = time.perf_counter() - stage
+    ambiguity = None
+    if prior is None and math.isfinite(config.gates.max_ambiguity):  # a prior picks the mode
+        stage = time.perf_counter()
+        fit, ambiguity = strongest_mode(fit, source_local, target_local, source_matched, target_matched, estimate, config)
+        timings["second_mode"] = time.perf_counter() - stage
+
+    local = fit.transformation
     transformation = _translation(target_origin) @ local @ _translation(-source_origin)
     # a motion about the centred target frame, expressed about its origin
-    covariance = change_frame(covariance_from_information(information, sigma, constraining), _translation(target_origin))
-    timings["refine"] = time.perf_counter() - stage
-
-    num_inliers = int(mask.sum())
-    reason = check_gates(num_inliers, fitness, rmse, transformation, prior, config)
-    ambiguity = 0.0
-    if reason is None and prior is None and math.isfinite(config.gates.max_ambiguity):  # a prior picks the mode
-        stage = time.perf_counter()
-        second = second_mode_inliers(source_matched, target_matched, local, config, estimate.iterations)
-        ambiguity = second / max(num_inliers, 1)
-        timings["second_mode"] = time.perf_counter() - stage
-        reason = check_ambiguity(ambiguity, config)
+    covariance = change_frame(fit.covariance(), _translation(target_origin))
+    evidence = Evidence(transformation, fit.num_inliers, fit.fitness, int(round(fit.fitness * len(source_local))),
+                        fit.inlier_rmse, ambiguity)
+    reason = check_gates(evidence, prior, config)
     timings["total"] = time.perf_counter() - started
     return RegistrationResult(
         transformation=transformation,
         accepted=reason is None,
         reason=reason,
-        fitness=fitness,
-        inlier_rmse=rmse,
-        num_inliers=num_inliers,
+        fitness=fit.fitness,
+        inlier_rmse=fit.inlier_rmse,
+        num_inliers=fit.num_inliers,
         source_keypoints=source_keypoints,
         target_keypoints=target_keypoints,
         correspondences=pairs,
-        inlier_mask=mask,
+        inlier_mask=fit.inlier_mask,
         covariance=covariance,
         timings=timings,
         ransac_iterations=estimate.iterations,
         ransac_converged=estimate.converged,
-        ambiguity=ambiguity,
+        ambiguity=ambiguity or 0.0,
     )
 

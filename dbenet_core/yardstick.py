@@ -10,7 +10,9 @@ depth-camera data, ``outdoor`` for LiDAR) on four groups of real pairs:
   each in the frame of its first camera (indoor);
 - ``kitti``: the KITTI pair of ``kitti/`` against its ICP-refined reference (outdoor);
 - ``hilti``: the Hilti OS0 keyframes 20-29 of ``train/hilti_os0``: every other one (20, 22, ...)
-  paired with the keyframe 1, 2 and 4 later within 20-29 (12 pairs, 1.3-5 m apart; outdoor).
+  paired with the keyframe 1, 2 and 4 later within 20-29 (12 pairs, 1.3-5 m apart; outdoor);
+- ``hilti_wide``: every pair of the keyframes 20-29 that lie 5-11 m apart (21 pairs, 4-87 deg;
+  outdoor): wide baselines, few descriptor matches, and the corridor's 4 m alias.
   Keyframes 0-19 are training data (docs/MODELS.md) and never enter the yardstick.
 
 Each pair is registered at its recorded pose and under ``poses`` seeded random re-posings of the
@@ -38,18 +40,21 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from dbenet_core.config import RegistrationConfig, preset
+from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.features import set_torch_threads
 from dbenet_core.geometry import transform_errors, transform_points
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
 
-REAL_GROUPS = ("3dmatch", "kinect", "kitti", "hilti")
+REAL_GROUPS = ("3dmatch", "kinect", "kitti", "hilti", "hilti_wide")
 # "rooms": synthetic training-layout rooms, only for choosing a model's FPFH weight (bench/fpfh_weight.py)
-GROUP_SETTING = {"3dmatch": "indoor", "kinect": "indoor", "kitti": "outdoor", "hilti": "outdoor", "rooms": "indoor"}
+GROUP_SETTING = {"3dmatch": "indoor", "kinect": "indoor", "kitti": "outdoor", "hilti": "outdoor", "hilti_wide": "outdoor",
+                 "rooms": "indoor"}
 PRECISE_LIMITS = (1.0, 0.3)
 LIDAR_MAX_SHIFT_M = 5.0
 HILTI_TEST_FRAMES = range(20, 30)
 HILTI_GAPS = (1, 2, 4)
 HILTI_TARGET_STRIDE = 2
+HILTI_WIDE_BASELINE_M = (5.0, 11.0)
 KINECT_SPLITS = ((0, 1), (2, 3, 4)), ((0, 1, 2), (3, 4))
 # Open3D 0.20's ScalableTSDFVolume extracts no points from these frames; a UniformTSDFVolume over the
 # frames' bounds at 2 cm (below the indoor preset's 2.5 cm voxels) does.
@@ -72,7 +77,8 @@ class RealPair:
 
 @dataclass
 class Trial:
-    """One registration of one pair at one pose with one descriptor (errors in deg and m)."""
+    """One registration of one pair at one pose with one descriptor (errors in deg and m), with the
+    evidence the gates judged (:class:`dbenet_core.gates.Evidence`) and the reason of a rejection."""
 
     group: str
     pair: str
@@ -86,6 +92,10 @@ class Trial:
     translation_error_m: float
     seconds: float
     ambiguity: float = 0.0
+    num_inliers: int = 0
+    overlap: float = 0.0
+    overlap_points: int = 0
+    reason: str | None = None
 
 
 def kinect_fragments(folder: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -145,16 +155,22 @@ def load_pairs(shared_data: Path, groups: tuple[str, ...], hilti_frames: range =
         root = shared_data / "kitti" / "seq00_000000_000001"
         pairs.append(RealPair("kitti", "seq00_000001->000000", read_points(root / "000001.bin")[:, :3],
                               read_points(root / "000000.bin")[:, :3], read_transform(root / "T_velo1_to_velo0_icp.txt")))
-    if "hilti" in groups:
+    if "hilti" in groups or "hilti_wide" in groups:
         folder = shared_data / "train" / "hilti_os0"
         sequence = KittiSequence.from_dir(folder, folder / "poses.txt")
         poses = sequence.poses_velo
-        for gap in HILTI_GAPS:
-            for target in hilti_frames[::HILTI_TARGET_STRIDE]:
-                source = target + gap
-                if source in hilti_frames:
-                    pairs.append(RealPair("hilti", f"{source:02d}->{target:02d}", sequence.scan(source)[:, :3],
-                                          sequence.scan(target)[:, :3], np.linalg.inv(poses[target]) @ poses[source]))
+
+        def hilti_pair(group: str, source: int, target: int) -> RealPair:
+            return RealPair(group, f"{source:02d}->{target:02d}", sequence.scan(source)[:, :3],
+                            sequence.scan(target)[:, :3], np.linalg.inv(poses[target]) @ poses[source])
+
+        if "hilti" in groups:
+            pairs += [hilti_pair("hilti", target + gap, target) for gap in HILTI_GAPS
+                      for target in hilti_frames[::HILTI_TARGET_STRIDE] if target + gap in hilti_frames]
+        if "hilti_wide" in groups:
+            low, high = HILTI_WIDE_BASELINE_M
+            pairs += [hilti_pair("hilti_wide", source, target) for target in hilti_frames for source in hilti_frames
+                      if source > target and low <= np.linalg.norm(poses[source][:3, 3] - poses[target][:3, 3]) <= high]
     return pairs
 
 
@@ -212,7 +228,7 @@ def run_trials(pairs: list[RealPair], descriptors: dict[str, dict[str, Registrat
                     rotation_error < max_rotation and translation_error < max_translation,
                     rotation_error < PRECISE_LIMITS[0] and translation_error < PRECISE_LIMITS[1],
                     inlier_ratio(*result.matched_points(), truth, MATCH_INLIER_DISTANCE[setting]), rotation_error, translation_error, seconds,
-                    result.ambiguity))
+                    result.ambiguity, result.num_inliers, result.fitness, result.overlap_points, result.reason))
                 bar.update()
     bar.close()
     return trials
@@ -253,7 +269,10 @@ def _figures(trials: list[Trial]) -> dict[str, float]:
             "inlier_ratio": float(np.mean([t.inlier_ratio for t in trials])),
             "median_rotation_error_deg": float(np.median([t.rotation_error_deg for t in successful])),
             "median_translation_error_m": float(np.median([t.translation_error_m for t in successful])),
-            "median_seconds": float(np.median([t.seconds for t in trials]))}
+            "median_seconds": float(np.median([t.seconds for t in trials])),
+            **{f"{truth}_{verdict}": sum((t.success == (truth == "right")) and (t.accepted == (verdict == "accepted"))
+                                         for t in trials)
+               for truth in ("right", "wrong") for verdict in ("accepted", "rejected")}}
 
 
 def summarise(trials: list[Trial]) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
@@ -285,6 +304,19 @@ def render_markdown(summary: dict, reference: str = "fpfh") -> str:
                 f"({unmoved['trials']}) | {moved['precise']:.2f} | {moved['accepted']:.2f} | {moved['inlier_ratio']:.3f} "
                 f"| {moved['median_rotation_error_deg']:.2f} / {moved['median_translation_error_m']:.3f} "
                 f"| {moved['median_seconds']:.2f} | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def render_confusion(summary: dict) -> str:
+    """Per group and descriptor, over every trial (recorded and random poses): right / wrong (the
+    success limits) x accepted / rejected by the gates."""
+    lines = ["| group | descriptor | right, accepted | right, rejected | wrong, accepted | wrong, rejected |",
+             "|---|---|---|---|---|---|"]
+    for group, rows in summary.items():
+        for descriptor, figures in rows.items():
+            counts = [figures["random"][key] + figures["unmoved"][key]
+                      for key in ("right_accepted", "right_rejected", "wrong_accepted", "wrong_rejected")]
+            lines.append(f"| {group} | {descriptor} | " + " | ".join(map(str, counts)) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -321,7 +353,8 @@ def _pose_count(text: str) -> int:
 def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that choose the yardstick's pairs, models, descriptors and poses (shared by
     ``dbenet eval real`` and the ``bench/`` sweeps that run its trials)."""
-    parser.add_argument("--shared-data", type=Path, default=Path("../shared/data"), help="the real data folder")
+    parser.add_argument("--shared-data", type=Path, default=shared_data_folder(),
+                        help="the real data folder (default: $DBENET_SHARED_DATA, else shared/data beside the repository)")
     parser.add_argument("--groups", nargs="+", choices=sorted(REAL_GROUPS), default=list(REAL_GROUPS))
     parser.add_argument("--poses", type=_pose_count, default=10, help="random poses per pair, besides the recorded one")
     parser.add_argument("--seed", type=int, default=0)
@@ -364,7 +397,7 @@ def run(args: argparse.Namespace) -> dict:
     report = {"poses": args.poses, "seed": args.seed, "groups": args.groups,
               "models": {"indoor": args.indoor_model or "indoor", "outdoor": args.outdoor_model or "outdoor"},
               "summary": summary, "trials": [asdict(t) for t in trials]}
-    table = render_markdown(summary)
+    table = render_markdown(summary) + "\n" + render_confusion(summary)
     if args.walk:
         report["walk"] = hilti_walk(args.shared_data, configs)
         table += "\n| Hilti walk (keyframes 20-29) | scans accepted | ATE m |\n|---|---|---|\n" + "".join(

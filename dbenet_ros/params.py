@@ -150,13 +150,21 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     Spec("ransac_time_budget", "Wall-time budget of RANSAC (seconds)", "ransac", "time_budget_s", (0.001, 600.0)),
     Spec("refine", "Refinement after RANSAC: none or point_to_plane (ICP)", "refine", "method",
          choices=get_args(core_config.RefineMethod)),
-    Spec("min_inliers", "Gate: minimum RANSAC inlier count", "gates", "min_inliers", (0, 100_000_000)),
+    Spec("min_inliers", "Gate: RANSAC inlier correspondences that accept an estimate on their own", "gates",
+         "min_inliers", (0, 100_000_000)),
+    Spec("min_inliers_with_overlap", "Gate: fewer inlier correspondences that suffice when the refined overlap "
+         "passes min_overlap and the ambiguity was measured (no motion prior)", "gates", "min_inliers_with_overlap",
+         (0, 100_000_000)),
+    Spec("min_overlap", "Gate: refined overlap (fraction of source keypoints within the inlier distance) that "
+         "makes up for fewer than min_inliers correspondences", "gates", "min_overlap", (0.0, 1.0)),
+    Spec("min_overlap_points", "Gate: source keypoints within the inlier distance that make up for fewer than "
+         "min_inliers correspondences", "gates", "min_overlap_points", (0, 100_000_000)),
     Spec("min_fitness", "Gate: minimum fitness (inliers / source points)", "gates", "min_fitness", (0.0, 1.0)),
     Spec("max_inlier_rmse", "Gate: maximum inlier RMSE (metres)", "gates", "max_inlier_rmse_factor", (1e-4, 100.0),
          to_field=_metres_to_factor, from_field=_factor_to_metres),
-    Spec("max_ambiguity", "Gate: largest share of the estimate's inliers that a different pose may explain "
-         "(a repeated structure); registrations without a motion prior only, with one the jump gates judge "
-         "(.inf: not measured, saves a second RANSAC)", "gates", "max_ambiguity", (1e-3, INF)),
+    Spec("max_ambiguity", "Gate: largest overlap of the strongest different pose, refined, over the estimate's "
+         "(a repeated structure; a stronger one becomes the estimate); registrations without a motion prior only, "
+         "with one the jump gates judge (.inf: not measured, saves a second RANSAC and ICP)", "gates", "max_ambiguity", (1e-3, INF)),
     Spec("max_translation", "Jump gate: largest deviation in translation from the motion prior (metres, .inf: "
          "none); sequential mode only, pair mode has no prior", "gates", "max_translation", (0.0, INF)),
     Spec("max_rotation_deg", "Jump gate: largest deviation in rotation from the motion prior (degrees, .inf: "

@@ -10,7 +10,7 @@ import torch
 
 from dbenet_core.config import RansacConfig, RegistrationConfig
 from dbenet_core.geometry import transform_errors, transform_points
-from dbenet_core.ransac import distinct_samples, ransac, required_iterations, rigid_fit, second_mode_inliers
+from dbenet_core.ransac import distinct_samples, ransac, required_iterations, rigid_fit, second_mode
 
 from terrain import fpfh_config, KNOWN_MOTION
 
@@ -116,18 +116,19 @@ def test_second_mode_measures_a_repeated_structure_and_not_chance():
     config = ransac_config(max_iterations=20_000)
     unique = ransac(source, target, config)
     assert transform_errors(unique.transformation, KNOWN_MOTION)[1] < 0.05
-    chance = second_mode_inliers(source, target, unique.transformation, config, unique.iterations)
+    _, chance = second_mode(source, target, unique.transformation, config, unique.iterations)
     assert chance < 0.1 * unique.inlier_mask.sum()
 
     aliased = target.copy()
     shifted = np.flatnonzero(inliers)[::2]
     aliased[shifted] += np.array([4.0, 0.0, 0.0])
     estimate = ransac(source, aliased, config)
-    second = second_mode_inliers(source, aliased, estimate.transformation, config, estimate.iterations)
+    pose, second = second_mode(source, aliased, estimate.transformation, config, estimate.iterations)
     assert second > 0.8 * estimate.inlier_mask.sum()
     assert second <= estimate.inlier_mask.sum() + 5, "the first search found the stronger mode"
+    assert abs(transform_errors(pose, estimate.transformation)[1] - 4.0) < 0.1, "the other mode is one period away"
 
 
 def test_second_mode_needs_enough_remote_correspondences():
     source, target, _ = outlier_correspondences(50, 1.0)
-    assert second_mode_inliers(source, target, KNOWN_MOTION, ransac_config(), 1000) == 0
+    assert second_mode(source, target, KNOWN_MOTION, ransac_config(), 1000) == (None, 0)

@@ -162,25 +162,25 @@ def periodic_terrain(sample_seed: int, length: float = 10.0, period: float = 2.0
 
 
 def test_a_repeated_structure_is_refused_as_ambiguous_and_a_unique_one_is_not(terrain_features):
-    """A scan of 3 m of a corridor that repeats every 2 m fits the 10 m map in several places: under
-    the default ``max_ambiguity`` (0.5) the estimate is refused with a reason naming the gate
-    (whichever place RANSAC picked); the unique terrain passes, its second pose explaining almost
-    nothing."""
+    """A scan of 3 m of a corridor that repeats every 2 m fits the 10 m map in several places
+    equally well: under the default ``max_ambiguity`` the estimate is refused with a reason naming
+    the gate (whichever place RANSAC picked); the unique terrain passes, its second pose
+    overlapping it far less."""
     config = fpfh_config()
-    assert config.gates.max_ambiguity == 0.5, "on by default"
+    assert math.isfinite(config.gates.max_ambiguity), "on by default"
     target = periodic_terrain(sample_seed=1)
     strip = periodic_terrain(sample_seed=3)
     strip = strip[(strip[:, 0] > 3.5) & (strip[:, 0] < 6.5)]
     source = transform_points(strip, invert_transform(KNOWN_MOTION)).astype(np.float32)
     result = register(source, target, config)
-    assert result.ambiguity > 0.6 and not result.accepted
+    assert result.ambiguity > config.gates.max_ambiguity and not result.accepted
     assert result.reason.startswith("gate max_ambiguity")
     assert result.to_dict()["ambiguity"] == result.ambiguity
     with_prior = register(source, target, config, prior=KNOWN_MOTION)
     assert with_prior.ambiguity == 0.0 and not (with_prior.reason or "").startswith("gate max_ambiguity"), \
         "a prior picks the mode: the jump gates judge, not the ambiguity gate"
     unique = register_features(*terrain_features, config)
-    assert unique.accepted and unique.ambiguity < 0.2
+    assert unique.accepted and unique.ambiguity < 0.75 < config.gates.max_ambiguity < result.ambiguity
     assert "second_mode" in unique.timings
     unmeasured = fpfh_config(gates=GateConfig(max_ambiguity=math.inf))
     assert register_features(*terrain_features, unmeasured).ambiguity == 0.0, "inf: not measured"

@@ -53,6 +53,25 @@ def test_summary_separates_random_and_unmoved_poses_and_renders_the_ratio():
     assert dbenet_row.endswith("| 0.00x / 1.00x |")
 
 
+def test_confusion_counts_right_and_wrong_against_accepted_and_rejected_over_every_pose():
+    def trial(pose, success, accepted):
+        return yardstick.Trial("hilti", "p", pose, "dbenet", accepted, success, False, 0.1, 1.0, 0.1, 0.5)
+
+    trials = [trial(0, True, True), trial(1, True, False), trial(2, True, False), trial(3, False, True), trial(4, False, False)]
+    table = yardstick.render_confusion(yardstick.summarise(trials))
+    assert "| hilti | dbenet | 1 | 2 | 1 | 1 |" in table
+
+
+@needs_shared
+def test_wide_baseline_pairs_are_held_out_keyframes_5_to_11_m_apart():
+    pairs = yardstick.load_pairs(SHARED, ("hilti_wide",))
+    assert len(pairs) == 21
+    for pair in pairs:
+        source, target = map(int, pair.name.split("->"))
+        assert source > target and {source, target} <= set(yardstick.HILTI_TEST_FRAMES)
+        assert 5.0 <= np.linalg.norm(pair.T_target_source[:3, 3]) <= 11.0
+
+
 @needs_shared
 def test_kinect_fragments_overlap_under_their_ground_truth():
     pairs = yardstick.load_pairs(SHARED, ("kinect",))

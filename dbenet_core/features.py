@@ -1,5 +1,5 @@
 """Descriptor registry: ``dbenet`` (the network, fused with FPFH by the model's weight) and ``fpfh``
-(Open3D FPFH), behind one interface.
+(Open3D FPFH, :mod:`dbenet_core.fpfh`), behind one interface.
 
 A descriptor maps ``[N, 3]`` points (metres), a :class:`~dbenet_core.config.RegistrationConfig`
 and the sensor's position in the points' frame (``viewpoint``, where normals face) to
@@ -16,7 +16,8 @@ import numpy as np
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.errors import InputError
-from dbenet_core.geometry import estimate_normals, to_open3d, voxel_downsample
+from dbenet_core.fpfh import fpfh_at, fuse_descriptors, invariant_part
+from dbenet_core.geometry import voxel_downsample
 
 Descriptor = Callable[[np.ndarray, RegistrationConfig, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -49,20 +50,6 @@ def describe(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarr
     return np.ascontiguousarray(keypoints, dtype=np.float32), np.ascontiguousarray(descriptors, dtype=np.float32)
 
 
-def fpfh_at(cloud, config: RegistrationConfig, viewpoint: np.ndarray) -> np.ndarray:
-    """33-d FPFH ``[M, 33]`` float64 of every point of an Open3D ``cloud`` (normals estimated in
-    place, facing ``viewpoint``); normal / feature radii are the config factors x voxel (m)."""
-    import open3d as o3d
-
-    voxel = config.voxel_size
-    options = config.descriptor
-    estimate_normals(cloud, options.fpfh_normal_radius_factor * voxel, options.fpfh_max_nn_normal, viewpoint)
-    search = o3d.geometry.KDTreeSearchParamHybrid(
-        radius=options.fpfh_feature_radius_factor * voxel, max_nn=options.fpfh_max_nn_feature
-    )
-    return np.asarray(o3d.pipelines.registration.compute_fpfh_feature(cloud, search).data).T
-
-
 @register_descriptor("fpfh")
 def fpfh_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """33-d FPFH on the voxel-downsampled cloud, normals facing ``viewpoint``."""
@@ -70,30 +57,12 @@ def fpfh_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.
     return np.asarray(cloud.points), fpfh_at(cloud, config, viewpoint)
 
 
-def fpfh_part(fpfh: np.ndarray, weight: float) -> np.ndarray:
-    """The FPFH columns of a fused descriptor: ``weight * FPFH / |FPFH|`` row by row (an all-zero
-    FPFH row, a point without neighbours, stays zero); float32."""
-    norms = np.linalg.norm(fpfh, axis=1, keepdims=True)
-    return (weight * np.divide(fpfh, norms, out=np.zeros_like(fpfh), where=norms > 0)).astype(np.float32)
-
-
-def network_scale(weight: float) -> float:
-    """Factor of the network's columns in a fused descriptor, so that rows stay unit length."""
-    return float(np.sqrt(1.0 - weight**2))
-
-
-def fuse_descriptors(network: np.ndarray, fpfh: np.ndarray, weight: float) -> np.ndarray:
-    """``[w * FPFH / |FPFH|, sqrt(1 - w^2) * network]`` row by row, float32: unit rows when the
-    network's are and the FPFH row is not all zero."""
-    return np.concatenate([fpfh_part(fpfh, weight), network_scale(weight) * network], axis=1).astype(np.float32)
-
-
 @register_descriptor("dbenet")
 def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """DBENet descriptors, one per voxel (keypoint: the voxel's centroid), from the model named (or
     checkpoint path) in the config: the network's 32-d unit descriptors, fused with FPFH at the same
     keypoints (normals facing ``viewpoint``; 65-d, or 64-d through the model's FPFH head:
-    :func:`invariant_part`) when the FPFH weight (the config's, else the model's) is above 0."""
+    :func:`~dbenet_core.fpfh.invariant_part`) when the FPFH weight (the config's, else the model's) is above 0."""
     try:
         from dbenet_core.model.inference import extract_features
     except ImportError as error:
@@ -106,19 +75,6 @@ def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: n
     if weight == 0.0:
         return keypoints, network
     return keypoints, fuse_descriptors(network, invariant_part(model, keypoints, config, viewpoint), weight)
-
-
-def invariant_part(model, keypoints: np.ndarray, config: RegistrationConfig, viewpoint: np.ndarray) -> np.ndarray:
-    """The hand-crafted columns' source at ``keypoints`` (normals facing ``viewpoint``): the model's
-    learned FPFH head on FPFH at its radii when it has one (:mod:`dbenet_core.model.fpfh_head`),
-    else the preset's 33-d FPFH."""
-    if not model.config.has_fpfh_head:
-        return fpfh_at(to_open3d(keypoints), config, viewpoint)
-    from dbenet_core.model.fpfh_head import describe_histograms, multiscale_fpfh
-
-    histograms = multiscale_fpfh(keypoints, model.config.voxel_size, model.config.fpfh_head_radius_factors,
-                                 model.config.fpfh_head_max_nn, viewpoint)
-    return describe_histograms(model.fpfh_head, histograms)
 
 
 def descriptor_model(config: RegistrationConfig):

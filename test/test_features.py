@@ -12,7 +12,7 @@ import torch
 
 from dbenet_core.checkpoints import load_model, save_checkpoint
 from dbenet_core.config import ConfigError, DescriptorConfig, with_voxel_size
-from dbenet_core.features import fpfh_at, fuse_descriptors
+from dbenet_core.fpfh import fpfh_at, fuse_descriptors
 from dbenet_core.geometry import invert_transform, to_open3d, transform_points
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.model.config import ModelConfigError

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from dbenet_core.config import RegistrationConfig, preset, with_voxel_size
-from dbenet_core.features import fpfh_at, fpfh_part, network_scale
+from dbenet_core.fpfh import fpfh_at, fpfh_part, network_scale
 from dbenet_core.geometry import to_open3d
 from dbenet_core.model.config import ModelConfig
 

@@ -40,10 +40,11 @@ from dbenet_core.checkpoints import load_model, read_provenance, save_checkpoint
 from dbenet_core.config import VIEWPOINT_MODES, ViewpointMode, check_viewpoint_mode
 from dbenet_core.datasets.training_pairs import (PairRecord, TrainingDataError, kitti_records, load_npz_points,
                                                 load_scan_points, threedmatch_records)
-from dbenet_core.geometry import estimate_viewpoint, transform_points, voxel_downsample
+from dbenet_core.fpfh import fragment_histograms
+from dbenet_core.geometry import transform_points
 from dbenet_core.matching import nearest_neighbour_pairs
 from dbenet_core.model.config import check_fpfh_head
-from dbenet_core.model.fpfh_head import FpfhHead, describe_histograms, multiscale_fpfh
+from dbenet_core.model.fpfh_head import FpfhHead, describe_histograms
 
 POSITIVE_RADIUS_VOXELS = 1.5
 INLIER_RADIUS_VOXELS = 4.0
@@ -90,14 +91,6 @@ class HeadPair:
     positives: np.ndarray  # [P, 2] (index in fragment 0, index in fragment 1)
 
 
-def fragment_histograms(points: np.ndarray, voxel_size: float, config: HeadTrainingConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Keypoints ``[M, 3]`` (voxel centroids, metres) and FPFH rows ``[M, 33 * S]`` of a fragment,
-    normals facing the configured viewpoint, as :func:`dbenet_core.features.invariant_part` makes them."""
-    viewpoint = estimate_viewpoint(points, voxel_size, config.seed) if config.viewpoint == "estimate" else np.zeros(3)
-    keypoints = np.asarray(voxel_downsample(points, voxel_size).points)
-    return keypoints.astype(np.float32), multiscale_fpfh(keypoints, voxel_size, config.radius_factors, config.max_nn, viewpoint)
-
-
 def _cached_histograms(path: Path, load: Callable[[Path], np.ndarray], cache: Path, voxel_size: float,
                        config: HeadTrainingConfig) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints and float16 FPFH rows of the fragment at ``path``, from the cache or computed and
@@ -107,7 +100,8 @@ def _cached_histograms(path: Path, load: Callable[[Path], np.ndarray], cache: Pa
     if cached.is_file():
         with np.load(cached) as data:
             return data["points"], data["histograms"]
-    points, histograms = fragment_histograms(load(path), voxel_size, config)
+    points, histograms = fragment_histograms(load(path), voxel_size, config.radius_factors, config.max_nn,
+                                             config.viewpoint, config.seed)
     histograms = histograms.astype(np.float16)
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(cached, points=points, histograms=histograms)

@@ -20,7 +20,8 @@ from tqdm import tqdm
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.datasets.threedmatch import ThreeDMatchError, ThreeDMatchTest
 from dbenet_core.geometry import invert_transform, transform_errors
-from dbenet_core.io import PointCloudIOError, read_points, read_transform
+from dbenet_core.io import read_points, read_transform
+from dbenet_core.io_records import PointCloudIOError
 from dbenet_core.metrics import (
     PAIR_MAX_ROTATION_DEG,
     PAIR_MAX_TRANSLATION,

@@ -8,7 +8,8 @@ it with zeros), raises :class:`PointCloudIOError` naming the file and the proble
 points of a ``.ply .npy .bin`` are returned as they are (the registration rejects them with a
 clear message); those of a ``.pcd`` are PCL's mark of a missing return (organised clouds, rows
 without returns) and are dropped, counted in :attr:`CloudFile.num_dropped` and logged as a warning.
-The PLY and PCD parsers live in :mod:`dbenet_core.io_ply` and :mod:`dbenet_core.io_pcd`.
+The PLY and PCD parsers live in :mod:`dbenet_core.io_ply` and :mod:`dbenet_core.io_pcd`, on the
+header and record readers of :mod:`dbenet_core.io_records`.
 """
 
 from __future__ import annotations
@@ -21,19 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.config import RansacConfig
-from dbenet_core.errors import InputError
 from dbenet_core.geometry import nearest_rotation
+from dbenet_core.io_records import PointCloudIOError
 
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".bin")
-HEADER_LIMIT = 65536  # bytes searched for the end of a PLY / PCD header
 MIN_FINITE_POINTS = RansacConfig.ransac_n
 """A cloud with fewer finite points than the smallest RANSAC sample can never be registered."""
 ROTATION_TOLERANCE = 1e-2
 logger = logging.getLogger(__name__)
-
-
-class PointCloudIOError(InputError):
-    """A point-cloud or transform file is missing, malformed or of an unsupported type."""
 
 
 @dataclass
@@ -198,48 +194,3 @@ def _read_kitti_bin(path: Path) -> np.ndarray:
     if size % 16:
         raise PointCloudIOError(f"{path}: {size} bytes is not a whole number of KITTI points (16 bytes each)")
     return _xyz_columns(np.fromfile(path, dtype=np.float32).reshape(-1, 4), path)
-
-
-def header_lines(path: Path, end: bytes) -> tuple[list[str], int]:
-    """The text lines of a PLY / PCD header up to the line starting with ``end`` and the header's size in bytes."""
-    with path.open("rb") as handle:
-        head = handle.read(HEADER_LIMIT)
-    lines, offset = [], 0
-    for raw in head.splitlines(keepends=True):
-        offset += len(raw)
-        line = raw.decode("ascii", errors="replace").strip()
-        lines.append(line)
-        if line.startswith(end.decode()):
-            return lines, offset
-    raise PointCloudIOError(f"{path}: no {end.decode()!r} line in the first {HEADER_LIMIT} bytes: not a valid header")
-
-
-def binary_records(path: Path, offset: int, count: int, dtype: np.dtype) -> np.ndarray:
-    """``count`` records of ``dtype`` from byte ``offset``; PointCloudIOError when the file holds fewer."""
-    available = max(path.stat().st_size - offset, 0)
-    if available < count * dtype.itemsize:
-        raise PointCloudIOError(
-            f"{path}: cut short: its header gives {count} points ({count * dtype.itemsize} bytes), "
-            f"the file holds {available} bytes of them ({available // dtype.itemsize} whole points)")
-    return np.fromfile(path, dtype=dtype, count=count, offset=offset)
-
-
-def ascii_points(path: Path, header_size: int, count: int, width: int, columns: list[int], skip: int = 0) -> np.ndarray:
-    """x, y, z (at ``columns``) as float64 of the ``count`` text lines that follow the header and
-    ``skip`` lines of other records, each line of at least ``width`` numbers."""
-    with path.open("rb") as handle:
-        handle.seek(header_size)
-        rows = [line.split() for line in handle.read().decode("ascii", errors="replace").splitlines() if line.strip()]
-    if len(rows) < skip + count:
-        after = f" after {skip} lines of other elements" if skip else ""
-        raise PointCloudIOError(f"{path}: cut short: its header gives {count} points{after}, "
-                                f"the file holds {max(len(rows) - skip, 0)} lines")
-    points = np.empty((count, 3), dtype=np.float64)
-    for index, row in enumerate(rows[skip:skip + count]):
-        try:
-            if len(row) < width:
-                raise ValueError(f"{len(row)} values, {width} properties")
-            points[index] = [float(row[column]) for column in columns]
-        except ValueError as error:
-            raise PointCloudIOError(f"{path}: point {index} is not {width} numbers ({error})") from None
-    return points

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbenet_core.io import PointCloudIOError, ascii_points, binary_records, header_lines
+from dbenet_core.io_records import PointCloudIOError, ascii_points, binary_records, header_lines
 
 PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}

@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-from dbenet_core.io import PointCloudIOError, ascii_points, binary_records, header_lines
+from dbenet_core.io_records import PointCloudIOError, ascii_points, binary_records, header_lines
 
 PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
              "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",

@@ -381,7 +381,7 @@ def prepare(args: argparse.Namespace, hilti_frames: range = HILTI_TEST_FRAMES
     applies ``--threads`` to torch once (the library leaves its process-wide setting alone).
     ``hilti_frames``: the Hilti keyframes to pair (the test split unless a sweep on training data asks)."""
     if not (args.shared_data / "3dmatch").is_dir():
-        from dbenet_core.io import PointCloudIOError
+        from dbenet_core.io_records import PointCloudIOError
 
         raise PointCloudIOError(f"{args.shared_data} holds no real data (no 3dmatch/ folder): pass --shared-data")
     set_torch_threads(args.threads)

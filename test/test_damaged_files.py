@@ -17,7 +17,8 @@ import pytest
 
 from dbenet_core.cli import main as dbenet_main
 from dbenet_core.datasets.kitti import KittiSequence
-from dbenet_core.io import PointCloudIOError, read_points, write_points
+from dbenet_core.io import read_points, write_points
+from dbenet_core.io_records import PointCloudIOError
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence
 from dbenet_ros.kitti2bag import main as kitti2bag_main
 from msg_tools.bags import iter_pointclouds

@@ -11,7 +11,8 @@ import pytest
 
 from dbenet_core.config import RefineConfig
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors
-from dbenet_core.io import PointCloudIOError, read_cloud, read_points, read_transform, write_points
+from dbenet_core.io import read_cloud, read_points, read_transform, write_points
+from dbenet_core.io_records import PointCloudIOError
 from dbenet_core.registration import register
 
 from terrain import KNOWN_MOTION, fpfh_config, terrain_pair  # noqa: F401 (terrain_pair: a fixture)

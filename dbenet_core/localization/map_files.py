@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from dbenet_core.file_hashes import sha256_of_file
 from dbenet_core.io import read_cloud, unwritable_reason
 from dbenet_core.io_pcd import write_pcd
 from dbenet_core.json_files import read_format_json
@@ -30,7 +31,6 @@ from dbenet_core.localization.errors import MapError
 from dbenet_core.localization.map_build import DEFAULT_MAP_FRAME, MapBuild
 from dbenet_core.localization.map_figure import plot_map
 from dbenet_core.trajectory import Trajectory, read_trajectory, write_tum
-from dbenet_core.training.provenance import sha256_of_file
 
 MAP_PCD, TRAJECTORY_TUM, MAP_JSON, MAP_PNG = "map.pcd", "trajectory_tum.txt", "map.json", "map.png"
 MAP_FILES = (MAP_PCD, TRAJECTORY_TUM, MAP_JSON, MAP_PNG)

@@ -9,17 +9,9 @@ import hashlib
 from pathlib import Path
 from typing import Any
 
-CHUNK_BYTES = 1 << 20
+from dbenet_core.file_hashes import sha256_of_file
+
 OUTPUT_FIELDS = ("out",)  # where the run wrote, not what it read: left out
-
-
-def sha256_of_file(path: Path) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with path.open("rb") as stream:
-        for chunk in iter(lambda: stream.read(CHUNK_BYTES), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def fingerprint(path: Path) -> dict[str, Any]:

@@ -194,6 +194,14 @@ def test_the_voxel_grid_merges_in_batches_to_the_plain_means(monkeypatch) -> Non
         grid.add(np.array([[1e6, 0.0, 0.0]]))
 
 
+def test_the_build_merges_the_grid_once_for_a_short_bag(monkeypatch, drive_bag, drive, stamps) -> None:
+    merged = []
+    merge = VoxelGrid._merge
+    monkeypatch.setattr(VoxelGrid, "_merge", lambda grid: (merged.append(len(grid._pending)), merge(grid)))
+    build_map(drive_bag, fpfh_outdoor(), poses=Trajectory(stamps, drive.poses), voxel=VOXEL)
+    assert [count for count in merged if count] == [SCANS]  # the scans' voxels wait in the buffer, merged at the end
+
+
 def copy_map(source: Path, target: Path) -> Path:
     target.mkdir()
     for name in ("map.pcd", "map.json", "trajectory_tum.txt"):

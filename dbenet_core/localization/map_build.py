@@ -117,7 +117,8 @@ def build_map(
         if pose is None:
             left_out.append(f"cloud {index}: the odometry has no pose for it")
             continue
-        grid = grid or VoxelGrid(voxel, pose[:3, 3])
+        if grid is None:
+            grid = VoxelGrid(voxel, pose[:3, 3])
         kept = crop_range(xyz, *range_m).astype(np.float64)
         grid.add(kept @ pose[:3, :3].T + (pose[:3, 3] - grid.origin))
         points_read += len(kept)

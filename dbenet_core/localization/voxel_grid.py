@@ -5,8 +5,9 @@ their count; the map's point of a voxel is their mean. Voxels are keyed by their
 packed into one int64 (21 bits an axis: about +-1.05 million voxels from the origin, +-105 km at
 0.1 m). A scan is reduced to its voxels at once and buffered; the buffer is merged into the sorted
 accumulated voxels whenever it holds as many voxels as they do (at least :data:`MIN_MERGE_VOXELS`),
-so memory stays within about three times the map's voxels and merging costs O(V log V) amortised.
-A place seen again adds counts, never voxels.
+so memory stays within a few times the map's voxels (about 180 bytes a voxel at the peak, merges
+included: docs/LOCALIZATION.md) and merging costs O(V log V) amortised. A place seen again adds
+counts, never voxels.
 """
 
 from __future__ import annotations

@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     mapping.add_argument("--submap-spacing", type=_positive_float,
                          help="metres between submap keyframes (default: SubmapLayout's, docs/LOCALIZATION.md)")
     mapping.add_argument("--submap-radius", type=_positive_float, help="submap radius in metres (default: SubmapLayout's)")
+    mapping.add_argument("--threads", type=_count, default=1,
+                         help="torch threads of the odometry and --describe (default 1, as the node's parameters file; "
+                              "0: torch's own, one per core)")
     mapping.add_argument("--no-progress", action="store_true", help="no progress bars")
     mapping.set_defaults(handler=_map)
 
@@ -174,6 +177,13 @@ def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
     return value
 
 
@@ -330,6 +340,10 @@ def _map(args: argparse.Namespace) -> int:
     config = config.replace(descriptor=dataclasses.replace(
         config.descriptor, **_given(("name", args.descriptor), ("model", args.model))))
     poses = None if args.poses is None else read_trajectory(args.poses)
+    if args.describe or (poses is None and args.pose_topic is None):  # the network, matching and RANSAC run on torch
+        from dbenet_core.features import set_torch_threads
+
+        set_torch_threads(args.threads or None)
     build = build_map(args.bag, config, topic=args.topic, poses=poses, pose_topic=args.pose_topic, voxel=args.voxel,
                       progress=not args.no_progress)
     write_map(out, build)

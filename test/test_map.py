@@ -26,6 +26,8 @@ from dbenet_core.localization.voxel_grid import VoxelGrid
 from dbenet_core.synthetic import generate_drive
 from dbenet_core.trajectory import Trajectory, read_trajectory, write_tum
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # what dbenet map sets (--threads 1), restored after
+
 SCANS = 6
 VOXEL = 0.2
 OFFSET = np.array([5e5, 5e6, 100.0])  # a UTM-sized map frame

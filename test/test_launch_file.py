@@ -63,3 +63,15 @@ def test_what_the_launch_file_sets_exists_on_the_node():
     assert list(shipped) == [name], "the default params_file must address the launched node by its name"
     default = next(call for call in _calls(tree, "DeclareLaunchArgument") if _first_string(call) == "params_file")
     assert "register_node.yaml" in ast.unparse(default)
+
+
+def test_the_shipped_params_file_sets_only_what_differs_from_the_code():
+    """A value the YAML restates drifts from the code's default unnoticed, and a ``mode`` in it would
+    fight the launch file's ``mode`` argument: the file keeps the preset's name and real overrides."""
+    from dbenet_ros.params import parameter_defaults
+
+    values = yaml.safe_load((REPO / "config" / "register_node.yaml").read_text())["dbenet_register"]["ros__parameters"]
+    defaults = parameter_defaults(values.get("preset", "outdoor"))
+    restated = sorted(name for name, value in values.items() if name in defaults and defaults[name] == value)
+    assert restated == [], f"config/register_node.yaml restates code defaults: {restated}"
+    assert "mode" not in values, "the launch file's mode argument sets the mode"

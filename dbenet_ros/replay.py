@@ -3,6 +3,11 @@
     replay BAG --out DIR [--overwrite] [--topic T] [--params-file YAML] [--preset P] [--model M]
            [--descriptor D] [-p NAME:=VALUE ...] [--gt POSES [--calib CALIB]]
            [--gt-topic TOPIC | --gt-frame FRAME] [--start I] [--end I] [--every K]
+           [--mode odometry | --mode localize --map MAP]
+
+``--mode localize`` localises the clouds in a prior map instead (:mod:`dbenet_ros.localize_replay`:
+trajectory_tum.txt of the accepted map-frame poses and metrics.json); the rest of this text is
+the odometry mode.
 
 Registration settings are the node's parameters (docs/ROS.md): from ``--params-file`` (the node's
 YAML), then ``--preset`` / ``--model`` / ``--descriptor``, then ``-p NAME:=VALUE`` (as ``ros2 run ... -p``).
@@ -31,16 +36,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
-import shutil
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from itertools import chain, count
 from pathlib import Path
 from typing import Any
 
@@ -51,22 +52,17 @@ from tqdm import tqdm
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError, report_input_error
 from dbenet_core.features import set_torch_threads
-from dbenet_core.io import unwritable_reason
 from dbenet_core.trajectory import Trajectory, write_kitti, write_tum
-from dbenet_ros.ground_truth import ground_truth_at, ground_truth_from_bag, ground_truth_from_file
+from dbenet_ros.ground_truth import ground_truth_from_file
 from dbenet_ros.outputs import DIAGNOSTICS, OutputOptions
 from dbenet_ros.params import DEFAULT_PRESET, NodeParameters, node_parameters
 from dbenet_ros.run_figures import latency_figures, plot_trajectory, trajectory_errors
+from dbenet_ros.replay_inputs import ReplayError, json_safe, open_inputs
 from dbenet_ros.sequential import SequentialStep
-from msg_tools.bags import BagError, BagWriter, MalformedCloud, ReadReport, count_messages, iter_pointclouds
+from msg_tools.bags import BagError, BagWriter, MalformedCloud
 
-OUTPUT_NAMES = ("bag", "trajectory_tum.txt", "trajectory_kitti.txt", "trajectory.png", "metrics.json")
 SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 NODE_SECTION = "dbenet_register"
-
-
-class ReplayError(InputError):
-    """Unusable replay input: output folder in use, bad parameters file, ground truth that does not fit."""
 
 
 @dataclass
@@ -112,41 +108,6 @@ def parse_parameter(text: str) -> tuple[str, Any]:
         raise ReplayError(f"parameter {name}: cannot parse value {value!r}: {err}") from err
 
 
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {key: _json_safe(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(item) for item in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    return value
-
-
-def check_out_dir(out_dir: Path, overwrite: bool = False) -> None:
-    """Check the output folder before any work, changing nothing: ReplayError for a file, a place
-    that cannot be written, or a non-empty folder without ``overwrite``."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ReplayError(f"--out {out_dir} is a file, not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
-        raise ReplayError(f"--out {out_dir} already exists and is not empty; pass --overwrite to replace "
-                          "the replay outputs in it")
-    if (reason := unwritable_reason(out_dir)) is not None:
-        raise ReplayError(f"--out {out_dir} cannot be written: {reason}")
-
-
-def prepare_out_dir(out_dir: Path) -> None:
-    """Create the (checked) output folder, removing replay's own earlier outputs (:data:`OUTPUT_NAMES`,
-    ``--overwrite``) and keeping anything else there."""
-    try:
-        for name in OUTPUT_NAMES:
-            target = out_dir / name
-            shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=out_dir).close()
-    except OSError as err:
-        raise ReplayError(f"--out {out_dir} cannot be written: {err.strerror or err}") from err
-
-
 def replay(
     bag: Path | str,
     out_dir: Path | str,
@@ -185,26 +146,15 @@ def replay(
     """
     bag, out_dir = Path(bag), Path(out_dir)
     odometry = odometry or OdometryConfig()
-    check_out_dir(out_dir, overwrite)
-    report = ReadReport()
-    clouds = iter_pointclouds(bag, topic, start, end, every, on_error="report", report=report)
-    first = next(clouds, None)
-    if first is None:
-        raise ReplayError(f"{bag}: no cloud selected (start={start}, end={end}, every={every})")
-    selected = range(*slice(start, end, every).indices(count_messages(bag, first.topic)))
-    if ground_truth_poses is not None and len(ground_truth_poses) < selected[-1] + 1:
-        raise ReplayError(f"--gt has {len(ground_truth_poses)} poses, the selection reaches cloud {selected[-1]} "
-                          f"of {first.topic}: one pose per cloud is needed")
-    in_bag = None if ground_truth_poses is not None else ground_truth_from_bag(
-        bag, first.frame_id, ground_truth_topic, ground_truth_frame)
-    prepare_out_dir(out_dir)
+    inputs = open_inputs(bag, out_dir, topic, start, end, every, overwrite, ground_truth_poses, ground_truth_topic,
+                         ground_truth_frame)
+    first, clouds, report = inputs.first, inputs.clouds, inputs.report
     counts, latencies, stamps, poses, indices = ReplayCounts(), [], [], [], []
-    stopped = truth_note = None
+    stopped = None
     try:
         with BagWriter(out_dir / "bag") as writer:
             sequential = SequentialStep.offline(config, odometry, output_options, writer.typestore)
-            selected_indices = count(start or 0, every)  # the bag index of each selected cloud
-            progress = tqdm(zip(selected_indices, chain([first], clouds)), total=len(selected), desc="replay", unit="scan")
+            progress = tqdm(inputs.scans(), total=inputs.total, desc="replay", unit="scan")
             try:
                 for index, cloud in progress:
                     if stop is not None and stop.is_set():
@@ -242,15 +192,7 @@ def replay(
             except BagError as err:
                 stopped = f"the bag could not be read further: {err}"
     finally:
-        trajectory = Trajectory(stamps, poses)
-        if ground_truth_poses is not None:
-            truth, truth_source = ground_truth_poses[indices], "file"
-        else:
-            truth = None if in_bag is None else ground_truth_at(trajectory.stamps_ns, in_bag)
-            truth_source = None if truth is None else in_bag.source
-            if in_bag is not None and truth is None and len(trajectory):
-                truth_note = (f"{in_bag.source} has no pose at every cloud stamp (within 1 ms, or between poses at "
-                              "most 0.5 s apart): no ATE / RPE")
+        trajectory, truth, truth_source, truth_note = inputs.truth_for(stamps, poses, indices)
         metrics = {
             "bag": str(bag),
             "topic": first.topic,
@@ -275,7 +217,7 @@ def _write_outputs(out_dir: Path, trajectory: Trajectory, truth: np.ndarray | No
     ate = metrics.get("ate_m", {}).get("rmse")
     title = f"{len(trajectory)} poses" + ("" if ate is None else f", ATE RMSE {ate:.3f} m")
     plot_trajectory(out_dir / "trajectory.png", trajectory.poses, truth, title)
-    (out_dir / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
+    (out_dir / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -299,6 +241,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--start", type=int, help="first cloud index")
     parser.add_argument("--end", type=int, help="cloud index to stop before")
     parser.add_argument("--every", type=int, default=1, help="use every K-th cloud")
+    parser.add_argument("--mode", choices=("odometry", "localize"), default="odometry",
+                        help="odometry (default), or localize in the prior map --map (dbenet_ros.localize_replay)")
+    parser.add_argument("--map", type=Path, help="--mode localize: a map folder of 'dbenet map', or its map.pcd")
     return parser
 
 
@@ -322,6 +267,29 @@ def output_options(parameters: NodeParameters) -> OutputOptions:
     return dataclasses.replace(parameters.outputs, aligned=False)
 
 
+def _localize(options: argparse.Namespace, parameters: NodeParameters, truth: np.ndarray | None,
+              stop: threading.Event, received: list[int]) -> int:
+    """``--mode localize``: :func:`dbenet_ros.localize_replay.replay_localize` and its summary line."""
+    from dbenet_ros.localize_replay import replay_localize
+
+    if options.map is None:
+        raise ReplayError("--mode localize needs --map (a map folder of 'dbenet map', or its map.pcd)")
+    metrics = replay_localize(options.bag, options.out, parameters.registration, options.map, topic=options.topic,
+                              odometry=parameters.odometry, ground_truth_poses=truth,
+                              ground_truth_topic=options.gt_topic, ground_truth_frame=options.gt_frame,
+                              start=options.start, end=options.end, every=options.every,
+                              overwrite=options.overwrite, stop=stop)
+    counts, first = metrics["counts"], metrics["first_fix"]
+    summary = (f"replay: {counts['scans']} clouds, {counts['fixes']} fixes, {counts['tracked']} tracked, "
+               f"{counts['searching']} searching, {counts['lost']} lost, {counts['refused']} refused; first fix "
+               + ("none" if first is None else f"after {first['after_s']:.1f} s") +
+               f"; tracking p50 {metrics['tracking_latency']['p50_ms']:.0f} ms")
+    if "errors" in metrics:
+        summary += f"; error p50 {metrics['errors']['translation_m']['p50']:.3f} m"
+    print(summary + f"; outputs in {options.out}")
+    return SIGNAL_EXIT_CODES[received[0]] if received else 0
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Command line entry point; returns 0 on success, 2 on bad input (bag, parameter, file, --out),
     130 / 143 after SIGINT / SIGTERM (which stop the replay after the cloud in progress; the outputs
@@ -338,6 +306,8 @@ def main(args: Sequence[str] | None = None) -> int:
         parameters = config_from_options(options)
         set_torch_threads(parameters.registration.descriptor.threads)  # once, before any torch work
         truth = None if options.gt is None else ground_truth_from_file(options.gt, options.calib)
+        if options.mode == "localize":
+            return _localize(options, parameters, truth, stop, received)
         result = replay(
             options.bag, options.out, parameters.registration, topic=options.topic,
             odometry=parameters.odometry,

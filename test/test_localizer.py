@@ -1,0 +1,196 @@
+"""Localisation in a prior map (:class:`dbenet_core.localization.Localizer`): a synthetic street
+mapped from its ground-truth poses (``build_map`` over a real rosbag2), then a second pass through
+it 1.5 m to the left and 2.5 m ahead localised from an unknown pose; a kidnap, a scan from another
+street and bad input. The real Hilti walk: a map without every fifth scan, those scans localised.
+FPFH only (no network), deterministic."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from bag_helpers import write_clouds_bag
+from dbenet_core.config import ConfigError, preset
+from dbenet_core.errors import InputError
+from dbenet_core.geometry import make_transform, transform_errors
+from dbenet_core.localization import (LocalizeConfig, Localizer, MapError, SubmapLayout, build_map, describe_submaps,
+                                      read_map, write_map)
+from dbenet_core.registration import RegistrationError
+from dbenet_core.synthetic import generate_drive
+from dbenet_core.synthetic.sensors import Raycaster, SpinningLidar
+from dbenet_core.trajectory import Trajectory
+from dbenet_ros.localize_replay import replay_localize
+from dbenet_ros.replay import main as replay_main
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SCANS = 24  # at 2 Hz and 10 m/s: a street of about 110 m
+LAYOUT = SubmapLayout(spacing=10.0, radius=30.0)
+SECOND_PASS = make_transform(np.eye(3), [2.5, 1.5, 0.0])  # the second pass, in the first pass's sensor frame
+FIX_LIMITS = (0.3, 2.0)  # m, deg: the issue's target for a first fix
+
+
+def fpfh_outdoor():
+    config = preset("outdoor")
+    return config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"))
+
+
+def stamps_of(times: np.ndarray) -> list[int]:
+    return [10**9 + round(float(t) * 1e9) for t in times]
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    """(drive, prior map, described map): the first pass mapped at 0.1 m from its true poses."""
+    drive = generate_drive(num_scans=SCANS, seed=3, rate_hz=2.0, azimuth_resolution_deg=0.72)
+    folder = tmp_path_factory.mktemp("street")
+    stamps = stamps_of(drive.times)
+    write_clouds_bag(folder / "bag", drive.scans, stamps)
+    build = build_map(folder / "bag", fpfh_outdoor(), poses=Trajectory(stamps, drive.poses), voxel=0.1)
+    write_map(folder / "map", build)
+    prior_map = read_map(folder / "map")
+    return drive, prior_map, describe_submaps(prior_map, fpfh_outdoor(), layout=LAYOUT)
+
+
+def second_pass(drive, indices) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(scan [N, 3], true T_map_sensor) of the second pass at the first pass's ``indices``."""
+    lidar, raycaster, rng = SpinningLidar(azimuth_resolution_deg=0.72), Raycaster(drive.mesh), np.random.default_rng(1)
+    poses = [drive.poses[i] @ SECOND_PASS for i in indices]
+    return [(lidar.scan(raycaster, pose, rng)[:, :3], pose) for pose in poses]
+
+
+def localizer(street, **settings) -> Localizer:
+    _, prior_map, described = street
+    return Localizer(prior_map, described, fpfh_outdoor(), LocalizeConfig(**settings))
+
+
+def errors(step, truth) -> tuple[float, float]:
+    """(rotation error deg, translation error m) of a step's pose."""
+    return transform_errors(step.pose, truth)
+
+
+def test_the_first_fix_from_an_unknown_pose_is_right_and_tracking_holds(street) -> None:
+    drive = street[0]
+    loc = localizer(street, check_every=5)
+    steps = []
+    for k, (scan, truth) in enumerate(second_pass(drive, range(2, 14))):
+        steps.append((loc.step(scan, 100.0 + 0.5 * k), truth))
+    first, truth = steps[0]
+    assert first.state == "localised" and first.estimator == "global", first.reason
+    rotation, translation = errors(first, truth)
+    assert translation <= FIX_LIMITS[0] and rotation <= FIX_LIMITS[1]
+    assert np.all(np.linalg.eigvalsh(first.covariance) > 0) and np.diag(first.covariance)[:3].min() >= 0.3**2 - 1e-12
+    for step, truth in steps[1:]:
+        assert step.state == "localised" and step.estimator == "tracking", step.reason
+        rotation, translation = errors(step, truth)
+        assert translation <= 0.2 and rotation <= 1.0
+    assert any(note.startswith("check agreed") for step, _ in steps for note in step.notes)
+
+
+def test_a_kidnap_is_detected_and_no_wrong_pose_is_published(street) -> None:
+    """Carried 60 m along the street between two scans: tracking refuses the scan (GICP lays it on
+    the old place with 0.7 of its points near the map, below min_tracking_overlap) and the
+    localiser is lost. Relocalising there within 3 scans is not met yet (the submap ranking puts
+    the wrong submaps first on this street: docs/LOCALIZATION.md), so it is not asserted."""
+    drive = street[0]
+    loc = localizer(street)
+    before, after = second_pass(drive, range(2, 5)), second_pass(drive, range(16, 18))
+    steps = [(loc.step(scan, 100.0 + 0.5 * k), truth) for k, (scan, truth) in enumerate(before + after)]
+    assert all(step.accepted for step, _ in steps[:3])
+    kidnapped = steps[3]
+    assert any(note.startswith("lost: tracking failed") for note in kidnapped[0].notes) or kidnapped[0].estimator == "global"
+    for step, truth in steps:
+        if step.accepted:
+            rotation, translation = errors(step, truth)
+            assert translation <= FIX_LIMITS[0] and rotation <= FIX_LIMITS[1], step.notes
+        else:
+            assert step.state == "lost" and step.covariance is None and step.reason
+
+
+def test_a_scan_from_outside_the_map_stays_searching_without_a_pose(street) -> None:
+    elsewhere = generate_drive(num_scans=2, seed=11, rate_hz=2.0, azimuth_resolution_deg=0.72)
+    loc = localizer(street)
+    for k, scan in enumerate(elsewhere.scans):
+        step = loc.step(scan[:, :3], 100.0 + 0.5 * k)
+        assert step.state == "searching" and step.pose is None and step.covariance is None
+        assert step.reason
+
+
+def test_bad_input_gives_a_clear_error(tmp_path, street) -> None:
+    with pytest.raises(MapError, match="no map at"):
+        read_map(tmp_path / "nowhere")
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "map.pcd").write_bytes(street[1].path.read_bytes()[:200])
+    with pytest.raises(InputError):
+        read_map(damaged)
+    with pytest.raises(ConfigError, match="localize.candidates"):
+        LocalizeConfig(candidates=0)
+    with pytest.raises(ConfigError, match="local_map_refresh"):
+        LocalizeConfig(local_map_radius=5.0, local_map_refresh=10.0)
+    loc = localizer(street)
+    with pytest.raises(RegistrationError):
+        loc.step(np.full((10, 3), np.nan), 1.0)
+    assert loc.state == "searching"
+
+
+def test_replay_localize_writes_the_map_frame_trajectory_and_metrics(tmp_path, street) -> None:
+    drive, prior_map, _ = street
+    scans = second_pass(drive, range(2, 8))
+    stamps = [10**9 + k * 500_000_000 for k in range(len(scans))]
+    write_clouds_bag(tmp_path / "bag", [scan for scan, _ in scans], stamps, poses=("/truth", [pose for _, pose in scans]))
+    metrics = replay_localize(tmp_path / "bag", tmp_path / "out", fpfh_outdoor(), prior_map.path.parent,
+                              ground_truth_topic="/truth")
+    counts, errors_m = metrics["counts"], metrics["errors"]["translation_m"]
+    print(f"synthetic street: first fix {metrics['first_fix']['wall_s']:.1f} s (wall), tracking p50 / p95 "
+          f"{metrics['tracking_latency']['p50_ms']:.0f} / {metrics['tracking_latency']['p95_ms']:.0f} ms, error p50 / max "
+          f"{errors_m['p50']:.3f} / {errors_m['max']:.3f} m, counts {counts}")
+    assert counts["scans"] == 6 and counts["fixes"] == 1 and counts["tracked"] == 5, counts
+    assert metrics["first_fix"]["scan"] == 1 and metrics["submap_cache_hit"]
+    assert metrics["errors"]["translation_m"]["max"] < 0.3 and metrics["errors"]["wrong_fixes"] == 0
+    lines = (tmp_path / "out" / "trajectory_tum.txt").read_text().splitlines()
+    assert len(lines) == 6 and float(lines[0].split()[0]) == pytest.approx(1.0)
+    assert replay_main([str(tmp_path / "bag"), "--out", str(tmp_path / "other"), "--mode", "localize"]) == 2
+
+
+def test_real_walk_scans_left_out_of_the_map_are_localised(tmp_path, shared_data) -> None:
+    """hilti_os0_rate: a map from the LIO poses of the scans but every fifth, those scans localised
+    from unknown poses, each on its own (a new Localizer: a first fix every time)."""
+    from dbenet_core.datasets.kitti import read_poses
+    from dbenet_core.io import read_points
+
+    walk = shared_data / "train" / "hilti_os0_rate"
+    if not walk.is_dir():
+        pytest.skip(f"{walk} is absent")
+    poses = read_poses(walk / "poses.txt")
+    scans = sorted((walk / "velodyne").glob("*.bin"))
+    held_out = list(range(0, len(scans), 5))
+    mapped = [i for i in range(len(scans)) if i not in held_out]
+    config = preset("outdoor")
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"))
+    stamps = [10**9 + i * 500_000_000 for i in range(len(scans))]
+    write_clouds_bag(tmp_path / "bag", [read_points(scans[i]) for i in mapped], [stamps[i] for i in mapped])
+    build = build_map(tmp_path / "bag", config, poses=Trajectory([stamps[i] for i in mapped], poses[mapped]), voxel=0.1)
+    write_map(tmp_path / "map", build)
+    prior_map = read_map(tmp_path / "map")
+    described = describe_submaps(prior_map, config)
+    fixes, wrong, found, seconds, refusals = 0, 0, [], [], []
+    for i in held_out:
+        step = Localizer(prior_map, described, config).step(read_points(scans[i]), stamps[i] * 1e-9)
+        seconds.append(step.timings["total"])
+        if not step.accepted:
+            refusals.append(f"scan {i}: {step.reason}")
+            continue
+        rotation, translation = transform_errors(step.pose, poses[i])
+        fixes += 1
+        wrong += int(translation > FIX_LIMITS[0] or rotation > FIX_LIMITS[1])
+        found.append((translation, rotation))
+    found = np.array(found).reshape(-1, 2)
+    print(f"hilti_os0_rate: {len(described.submaps)} submaps, {fixes} fixes of {len(held_out)} held-out scans, {wrong} "
+          f"wrong; error p50 / max {np.median(found[:, 0]):.3f} / {found[:, 0].max():.3f} m, "
+          f"{np.median(found[:, 1]):.2f} / {found[:, 1].max():.2f} deg; fix time p50 / max {np.median(seconds):.1f} / "
+          f"{max(seconds):.1f} s; refused: {refusals}")
+    assert wrong == 0
+    assert fixes >= len(held_out) // 2

@@ -98,6 +98,7 @@ class Localizer:
         fix = global_fix(features, self.submaps, self.prior_map, self.config, self.localize)
         timings.update(fix.timings)
         if fix.pose is None:
+            self.state = "lost" if self.state == "localised" else self.state  # a refused initial pose
             timings["total"] = time.perf_counter() - started
             return LocalizeStep(None, None, self.state, fix.reason, None, timings, notes=notes)
         return self._fixed(fix, points, stamp_s, timings, started, notes)

@@ -303,7 +303,8 @@ def test_parameters_load_from_the_shipped_params_file(context) -> None:
         assert node.config.descriptor.name == "fpfh", "-p after the params file overrides the preset"
         given = {name: value for name, value in values.items() if name != "preset"}
         assert node.parameters == node_parameters(values["preset"], {**given, "descriptor": "fpfh"})
-        assert node.settings.mode == values["mode"] and node.settings.qos_depth == values["qos_depth"]
+        assert node.config.gates.max_translation == values["max_translation"]
+        assert node.settings.mode == parameter_defaults(values["preset"])["mode"], "the YAML leaves mode to the code"
         voxel, depth = node.describe_parameters(["voxel_size", "qos_depth"])
         assert voxel.description and voxel.read_only and voxel.floating_point_range[0].from_value > 0
         assert depth.integer_range[0].from_value == 1 and depth.integer_range[0].to_value == 5

@@ -2,7 +2,7 @@
 mapped from its ground-truth poses (``build_map`` over a real rosbag2), then a second pass through
 it 1.5 m to the left and 2.5 m ahead localised from an unknown pose; a kidnap, a scan from another
 street and bad input. The real Hilti walk: a map without every fifth scan, those scans localised.
-FPFH only (no network), deterministic."""
+FPFH on the synthetic street (fast, no network); the shipped outdoor model on the real walk. Deterministic."""
 
 from __future__ import annotations
 
@@ -174,8 +174,8 @@ def test_replay_localize_writes_the_map_frame_trajectory_and_metrics(tmp_path, s
 
 def test_real_walk_scans_left_out_of_the_map_are_localised(tmp_path, shared_data) -> None:
     """hilti_os0_rate: a map from the LIO poses of the scans but every fifth, those scans localised
-    from unknown poses, each on its own (a new Localizer: a first fix every time). FPFH finds few:
-    what is asserted is that none is wrong (docs/LOCALIZATION.md has the figures)."""
+    from unknown poses, each on its own (a new Localizer: a first fix every time), with the shipped
+    outdoor model (FPFH found 1 of 18, for too few inliers; docs/LOCALIZATION.md has the figures)."""
     from dbenet_core.datasets.kitti import read_poses
     from dbenet_core.io import read_points
 
@@ -187,7 +187,6 @@ def test_real_walk_scans_left_out_of_the_map_are_localised(tmp_path, shared_data
     held_out = list(range(0, len(scans), 5))
     mapped = [i for i in range(len(scans)) if i not in held_out]
     config = preset("outdoor")
-    config = config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"))
     stamps = [10**9 + i * 500_000_000 for i in range(len(scans))]
     write_clouds_bag(tmp_path / "bag", [read_points(scans[i]) for i in mapped], [stamps[i] for i in mapped])
     build = build_map(tmp_path / "bag", config, poses=Trajectory([stamps[i] for i in mapped], poses[mapped]), voxel=0.1)
@@ -210,5 +209,6 @@ def test_real_walk_scans_left_out_of_the_map_are_localised(tmp_path, shared_data
           f"wrong; error p50 / max {np.median(found[:, 0]):.3f} / {found[:, 0].max():.3f} m, "
           f"{np.median(found[:, 1]):.2f} / {found[:, 1].max():.2f} deg; fix time p50 / max {np.median(seconds):.1f} / "
           f"{max(seconds):.1f} s; refused: {refusals}")
-    # FPFH on 2026-12-23: 1 fix of 18 (0.02 m, 0.07 deg), 0 wrong; the others refused (too few inliers)
-    assert wrong == 0 and fixes >= 1
+    # 2026-12-23: 15 fixes of 18 (70, 75, 80 refused: too few inliers), within 0.05 m / 0.2 deg of the LIO
+    # poses, 9-15 s each on the 2 shared cores
+    assert wrong == 0 and fixes >= 15 and found[:, 0].max() < 0.1

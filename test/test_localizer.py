@@ -210,5 +210,5 @@ def test_real_walk_scans_left_out_of_the_map_are_localised(tmp_path, shared_data
           f"{np.median(found[:, 1]):.2f} / {found[:, 1].max():.2f} deg; fix time p50 / max {np.median(seconds):.1f} / "
           f"{max(seconds):.1f} s; refused: {refusals}")
     # 2026-12-23: 15 fixes of 18 (70, 75, 80 refused: too few inliers), within 0.05 m / 0.2 deg of the LIO
-    # poses, 9-15 s each on the 2 shared cores
+    # poses, 7-18 s each on the 2 shared cores
     assert wrong == 0 and fixes >= 15 and found[:, 0].max() < 0.1

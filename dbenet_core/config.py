@@ -73,7 +73,7 @@ class DescriptorConfig:
 
     ``viewpoint``: where the normals of FPFH (and of the model's FPFH head) face. ``origin``: the
     cloud's frame origin, the sensor of a scan in its own frame. ``estimate``:
-    :func:`dbenet_core.geometry.estimate_viewpoint`, for clouds whose frame is not the camera's
+    :func:`dbenet_core.pointcloud.estimate_viewpoint`, for clouds whose frame is not the camera's
     (fragments re-posed or fused in a map frame); the ``indoor`` preset's choice.
     """
 

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
-from dbenet_core.geometry import estimate_normals, skew, to_open3d, transform_points
+from dbenet_core.geometry import skew, transform_points
+from dbenet_core.pointcloud import estimate_normals, to_open3d
 
 MIN_SIGMA = 1e-3
 """Metres: the smallest residual RMSE a covariance assumes (a perfect fit does not mean no uncertainty)."""

@@ -17,7 +17,7 @@ import numpy as np
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.errors import InputError
 from dbenet_core.fpfh import fpfh_at, fuse_descriptors, invariant_part
-from dbenet_core.geometry import voxel_downsample
+from dbenet_core.pointcloud import voxel_downsample
 
 Descriptor = Callable[[np.ndarray, RegistrationConfig, np.ndarray], tuple[np.ndarray, np.ndarray]]
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig, ViewpointMode
-from dbenet_core.geometry import estimate_normals, estimate_viewpoint, to_open3d, voxel_downsample
+from dbenet_core.pointcloud import estimate_normals, estimate_viewpoint, to_open3d, voxel_downsample
 
 # A learned head's input is fixed by what it was trained on, so these stay here and do not follow a
 # preset's DescriptorConfig (whose defaults, 5 / 2 voxels and 30 normal neighbours, they equal): a
@@ -68,7 +68,7 @@ def multiscale_fpfh(keypoints: np.ndarray, voxel_size: float, radius_factors: li
 def fragment_histograms(points: np.ndarray, voxel_size: float, radius_factors: list[float], max_nn: list[int],
                         viewpoint: ViewpointMode, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints ``[M, 3]`` (voxel centroids, metres) and FPFH rows ``[M, 33 * S]``
-    (:func:`multiscale_fpfh`) of a fragment, normals facing :func:`~dbenet_core.geometry.estimate_viewpoint`
+    (:func:`multiscale_fpfh`) of a fragment, normals facing :func:`~dbenet_core.pointcloud.estimate_viewpoint`
     (``seed``) or the frame origin (``viewpoint``), as :func:`invariant_part` makes them."""
     facing = estimate_viewpoint(points, voxel_size, seed) if viewpoint == "estimate" else np.zeros(3)
     keypoints = np.asarray(voxel_downsample(points, voxel_size).points)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from dbenet_core.config import MatchConfig
-from dbenet_core.geometry import random_sample_indices
+from dbenet_core.pointcloud import random_sample_indices
 
 BLOCK_ELEMENTS = 1 << 22
 """Entries of one block of the distance matrix (16 MiB of float32): large enough for an efficient

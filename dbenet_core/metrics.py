@@ -18,9 +18,9 @@ from dbenet_core.geometry import (
     invert_transform,
     make_transform,
     rotation_angle_deg,
-    rotation_to_quaternion,
     transform_errors,
 )
+from msg_tools.quaternions import rotation_to_quaternion
 
 INLIER_DISTANCE = 0.10
 FMR_INLIER_RATIO = 0.05

@@ -19,7 +19,8 @@ from scipy.spatial import cKDTree
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.estimation import Fit, fit_pose, refine_each, residuals, root_mean_square
-from dbenet_core.geometry import make_transform, random_sample_indices, transform_points
+from dbenet_core.geometry import make_transform, transform_points
+from dbenet_core.pointcloud import random_sample_indices
 from dbenet_core.ransac import SECOND_MODE_SEPARATION, RansacEstimate, second_mode
 
 ALIAS_SAMPLE = 1000

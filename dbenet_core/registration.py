@@ -28,9 +28,10 @@ from dbenet_core.errors import InputError
 from dbenet_core.estimation import covariance_from_information, fit_pose
 from dbenet_core.features import describe
 from dbenet_core.gates import Evidence, check_gates
-from dbenet_core.geometry import change_frame, crop_range, estimate_viewpoint, make_transform, random_sample_indices
+from dbenet_core.geometry import change_frame, make_transform
 from dbenet_core.matching import correspondences
 from dbenet_core.modes import strongest_mode
+from dbenet_core.pointcloud import crop_range, estimate_viewpoint, random_sample_indices
 from dbenet_core.ransac import ransac
 
 

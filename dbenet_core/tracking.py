@@ -21,7 +21,8 @@ from scipy.spatial.transform import Rotation
 from dbenet_core.config import OdometryConfig
 from dbenet_core.degeneracy import Degeneracy, find_degeneracy, remap
 from dbenet_core.estimation import covariance_from_information
-from dbenet_core.geometry import change_frame, crop_range, invert_transform, motion_magnitude, project_se3, transform_points
+from dbenet_core.geometry import change_frame, invert_transform, motion_magnitude, project_se3, transform_points
+from dbenet_core.pointcloud import crop_range
 
 # small_gicp's information matrix is over (rotation, translation) of a perturbation on the right
 # (in the source frame); the package's covariances are (x, y, z, roll, pitch, yaw) on the left.

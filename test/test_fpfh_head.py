@@ -15,10 +15,11 @@ from dbenet_core.checkpoints import CheckpointError, load_model, save_checkpoint
 from dbenet_core.cli import main as cli_main
 from dbenet_core.config import ConfigError, DescriptorConfig, indoor
 from dbenet_core.fpfh import multiscale_fpfh
-from dbenet_core.geometry import estimate_normals, estimate_viewpoint, to_open3d, transform_points, voxel_downsample
+from dbenet_core.geometry import transform_points
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.model.config import ModelConfigError
 from dbenet_core.model.fpfh_head import describe_histograms
+from dbenet_core.pointcloud import estimate_normals, estimate_viewpoint, voxel_downsample
 from dbenet_core.registration import compute_features
 from dbenet_core.training.train_head import HeadTrainingConfig, build_pairs, control_descriptors, nearest_inlier_ratio, train_head
 

@@ -1,4 +1,4 @@
-"""dbenet_core.geometry: transforms, range crop, voxel grid, motion scaling."""
+"""dbenet_core.geometry: transforms, pose errors, motion scaling."""
 
 from __future__ import annotations
 
@@ -7,14 +7,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dbenet_core.geometry import (
-    crop_range,
     invert_transform,
     make_transform,
     rotation_angle_deg,
     scale_motion,
     transform_errors,
     transform_points,
-    voxel_downsample,
 )
 
 from terrain import KNOWN_MOTION
@@ -25,9 +23,6 @@ def test_geometry_helpers():
     moved = transform_points(points, KNOWN_MOTION)
     np.testing.assert_allclose(transform_points(moved, invert_transform(KNOWN_MOTION)), points, atol=1e-12)
     np.testing.assert_allclose(invert_transform(KNOWN_MOTION) @ KNOWN_MOTION, np.eye(4), atol=1e-12)
-    assert crop_range(points, 2.0, 10.0).tolist() == [[0.0, 5.0, 0.0]]
-    grid = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.31, 0.0, 0.0]])
-    assert len(voxel_downsample(grid, 0.1).points) == 2
     rotation_error, translation_error = transform_errors(KNOWN_MOTION, np.eye(4))
     assert rotation_error == pytest.approx(np.degrees(Rotation.from_matrix(KNOWN_MOTION[:3, :3]).magnitude()))
     assert translation_error == pytest.approx(np.linalg.norm([0.4, -0.2, 0.1]))

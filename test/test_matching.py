@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from dbenet_core.config import MatchConfig
-from dbenet_core.geometry import random_sample_indices
 from dbenet_core import matching
 from dbenet_core.matching import correspondences, match_features
+from dbenet_core.pointcloud import random_sample_indices
 
 
 def test_mutual_matching_keeps_only_mutual_nearest_neighbours():

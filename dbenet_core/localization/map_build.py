@@ -21,11 +21,11 @@ from tqdm import tqdm
 from dbenet_core.bag_poses import read_bag_poses
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError
-from dbenet_core.geometry import crop_range
 from dbenet_core.localization import DEFAULT_MAP_VOXEL
 from dbenet_core.localization.errors import MapError
 from dbenet_core.localization.scan_poses import IndexedPoses, OdometryPoses, ScanPoses, StampedPoses
 from dbenet_core.localization.voxel_grid import VoxelGrid
+from dbenet_core.pointcloud import crop_range
 from dbenet_core.trajectory import Trajectory
 from msg_tools.bags import MalformedCloud, ReadReport, count_messages, iter_pointclouds, pointcloud_topics
 

@@ -14,11 +14,12 @@ import numpy as np
 import small_gicp
 
 from dbenet_core.config import OdometryConfig
-from dbenet_core.geometry import invert_transform, motion_magnitude, random_sample_indices, within
+from dbenet_core.geometry import invert_transform, motion_magnitude, within
 from dbenet_core.localization.global_fix import map_overlap
 from dbenet_core.localization.map_files import PriorMap
 from dbenet_core.odometry.motion import MotionModel
 from dbenet_core.odometry.track import track_scan
+from dbenet_core.pointcloud import random_sample_indices
 from dbenet_core.tracking import Tracker, TrackResult
 
 MIN_CROP_POINTS = 100

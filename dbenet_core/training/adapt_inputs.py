@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from dbenet_core.bag_poses import read_bag_poses
 from dbenet_core.errors import InputError
-from dbenet_core.geometry import voxel_downsample
+from dbenet_core.pointcloud import voxel_downsample
 from dbenet_core.trajectory import Trajectory, read_trajectory
 from msg_tools.bags import BagCloud, count_messages, iter_pointclouds, pointcloud_topics
 

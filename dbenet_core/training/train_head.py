@@ -5,7 +5,7 @@
 
 Each fragment of an FCGF 3DMatch training layout (or scan of a KITTI odometry layout, paired with
 the first later scan ``--min-distance`` metres away) is described once, as registration describes it:
-keypoints at its voxel centroids, normals facing :func:`~dbenet_core.geometry.estimate_viewpoint`
+keypoints at its voxel centroids, normals facing :func:`~dbenet_core.pointcloud.estimate_viewpoint`
 (or the frame origin with ``--viewpoint origin``, the default for KITTI scans), FPFH at the head's radii; the rows are cached in
 ``--cache``. Positives are keypoints within 1.5 voxels of each other under the ground truth. The
 loss is InfoNCE (temperature ``temperature``) over ``correspondences`` positives per pair, in both

@@ -18,7 +18,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from bench.model import CASES, median_seconds, read_cloud
-from dbenet_core.features import cached_model
+from dbenet_core.descriptors import cached_model
 from dbenet_core.kpconv.blocks import Neighborhood
 from dbenet_core.kpconv.pyramid import build_pyramid
 from dbenet_core.model.kpfcn import KPFCN, KPFCNInput

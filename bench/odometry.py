@@ -55,7 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dbenet_core.config import DescriptorConfig, OdometryConfig, preset  # noqa: E402
-from dbenet_core.features import set_torch_threads  # noqa: E402
+from dbenet_core.descriptors import set_torch_threads  # noqa: E402
 from dbenet_core.geometry import invert_transform, motion_magnitude, scale_motion, skew  # noqa: E402
 from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.odometry import Odometry  # noqa: E402

@@ -341,7 +341,7 @@ def _map(args: argparse.Namespace) -> int:
         config.descriptor, **_given(("name", args.descriptor), ("model", args.model))))
     poses = None if args.poses is None else read_trajectory(args.poses)
     if args.describe or (poses is None and args.pose_topic is None):  # the network, matching and RANSAC run on torch
-        from dbenet_core.features import set_torch_threads
+        from dbenet_core.descriptors import set_torch_threads
 
         set_torch_threads(args.threads or None)
     build = build_map(args.bag, config, topic=args.topic, poses=poses, pose_topic=args.pose_topic, voxel=args.voxel,

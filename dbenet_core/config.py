@@ -64,7 +64,7 @@ class DescriptorConfig:
     setting is process-wide and taken by each thread at its first torch call, so the library never
     changes it: the process's entry point (the node at start-up, before its worker thread starts;
     ``replay``; ``dbenet eval real``) applies it once with
-    :func:`~dbenet_core.features.set_torch_threads`. None leaves torch's setting (one per core).
+    :func:`~dbenet_core.descriptors.set_torch_threads`. None leaves torch's setting (one per core).
     Where other processes share the cores, as on a robot's computer, 1 is the robust choice
     (docs/benchmarks/threads.md).
 

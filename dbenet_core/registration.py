@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.descriptors import describe
 from dbenet_core.errors import InputError
 from dbenet_core.estimation import covariance_from_information, fit_pose
-from dbenet_core.features import describe
 from dbenet_core.gates import Evidence, check_gates
 from dbenet_core.geometry import change_frame, make_transform
 from dbenet_core.matching import correspondences

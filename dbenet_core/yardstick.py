@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from dbenet_core.config import RegistrationConfig, preset
 from dbenet_core.datasets.paths import shared_data_folder
-from dbenet_core.features import set_torch_threads
+from dbenet_core.descriptors import set_torch_threads
 from dbenet_core.geometry import transform_errors, transform_points
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
 

@@ -40,8 +40,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from dbenet_core.descriptors import set_torch_threads
 from dbenet_core.errors import InputError
-from dbenet_core.features import set_torch_threads
 from dbenet_core.odometry import Odometry
 from dbenet_core.registration import register, warm_up
 from dbenet_ros.inputs import InputSubscription, LatestSlot, Scan

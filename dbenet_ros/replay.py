@@ -50,8 +50,8 @@ import yaml
 from tqdm import tqdm
 
 from dbenet_core.config import OdometryConfig, RegistrationConfig
+from dbenet_core.descriptors import set_torch_threads
 from dbenet_core.errors import InputError, report_input_error
-from dbenet_core.features import set_torch_threads
 from dbenet_core.trajectory import Trajectory, write_kitti, write_tum
 from dbenet_ros.ground_truth import ground_truth_from_file
 from dbenet_ros.outputs import DIAGNOSTICS, OutputOptions

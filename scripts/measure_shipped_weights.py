@@ -50,7 +50,7 @@ def main() -> int:
                         help="also measure each model's descriptor as shipped (fused with FPFH by its own weight)")
     parser.add_argument("--margin", type=float, default=2.0, help="factor for the suggested floors / ceilings")
     args = parser.parse_args()
-    from dbenet_core.features import set_torch_threads
+    from dbenet_core.descriptors import set_torch_threads
 
     set_torch_threads(1)  # as the test (conftest's one_torch_thread)
     with tempfile.TemporaryDirectory() as folder:

@@ -355,7 +355,7 @@ def test_a_model_with_an_fpfh_weight_trains_on_the_descriptor_registration_compu
     import json
 
     from dbenet_core.config import preset
-    from dbenet_core.features import dbenet_features
+    from dbenet_core.descriptors import dbenet_features
     from dbenet_core.model import prepare_batch
     from dbenet_core.training.fused_descriptors import fpfh_settings, training_descriptors
     from dbenet_core.training.train_config import TrainingError

@@ -88,7 +88,7 @@ class ModelConfig:
 
     ``fpfh_weight`` (w in [0, 1)) is the share of the hand-crafted branch in the descriptor the
     registration uses: ``[w * FPFH / |FPFH|, sqrt(1 - w^2) * network]`` (unit length, 65-d), with
-    FPFH computed at the network's keypoints (:func:`dbenet_core.features.dbenet_features`). 0 is
+    FPFH computed at the network's keypoints (:func:`dbenet_core.descriptors.dbenet_features`). 0 is
     the network alone: FCGF / IMFNet checkpoints import with 0. The weight belongs to the model
     because it is chosen by measuring this network against FPFH (docs/MODELS.md).
 

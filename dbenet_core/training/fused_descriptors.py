@@ -1,5 +1,5 @@
 """The descriptors a training loss and its validation see: the network's, or, for a model with an
-FPFH weight, the fused descriptor that registration computes (:func:`dbenet_core.features.dbenet_features`).
+FPFH weight, the fused descriptor that registration computes (:func:`dbenet_core.descriptors.dbenet_features`).
 
 Training through the fusion (``dbenet train --fused-loss``) is meant to make the network learn what
 FPFH misses instead of re-learning it: the FPFH columns are constants (no gradient), the network's

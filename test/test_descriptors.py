@@ -1,4 +1,4 @@
-"""dbenet_core.features: the dbenet descriptor fused with FPFH (the model's fpfh_weight or the
+"""dbenet_core.descriptors: the dbenet descriptor fused with FPFH (the model's fpfh_weight or the
 config's), FPFH at the network's keypoints, and the weight's validation."""
 
 from __future__ import annotations

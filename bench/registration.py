@@ -35,11 +35,11 @@ import torch
 from compare import DATA, PAIRS, descriptor_config, is_success
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.estimation import inlier_mask
+from dbenet_core.features import compute_features
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.matching import correspondences
 from dbenet_core.pointcloud import to_open3d
 from dbenet_core.ransac import ransac, required_iterations
-from dbenet_core.registration import compute_features
 
 OPEN3D_ROUND_ITERATIONS = 5000
 

@@ -26,9 +26,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dbenet_core import yardstick  # noqa: E402
 from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_core.descriptors import set_torch_threads  # noqa: E402
+from dbenet_core.features import compute_features
 from dbenet_core.geometry import transform_points  # noqa: E402
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, inlier_ratio  # noqa: E402
-from dbenet_core.registration import compute_features, register_features  # noqa: E402
+from dbenet_core.registration import register_features  # noqa: E402
 
 
 def thickened(points: np.ndarray, copies: int, jitter: float, seed: int) -> np.ndarray:

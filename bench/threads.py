@@ -30,8 +30,8 @@ import json, sys, time
 import numpy as np, torch
 torch.set_num_threads(int(sys.argv[1]))
 from dbenet_core.config import preset
+from dbenet_core.features import compute_features
 from dbenet_core.io import read_points
-from dbenet_core.registration import compute_features
 config, points = preset("outdoor"), read_points(sys.argv[2])
 compute_features(points, config)
 seconds = []

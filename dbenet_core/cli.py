@@ -233,9 +233,10 @@ def format_result(result: RegistrationResult, preset_name: str | None = None) ->
 
 
 def _register(args: argparse.Namespace) -> int:
+    from dbenet_core.features import validate_points
     from dbenet_core.geometry import transform_points
     from dbenet_core.io import check_output_ply, read_points, write_points
-    from dbenet_core.registration import register, validate_points
+    from dbenet_core.registration import register
 
     out = None if args.out is None else check_output_ply(args.out)
     with stdout_to_stderr(args.json):

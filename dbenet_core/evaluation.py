@@ -33,8 +33,9 @@ from dbenet_core.metrics import (
     registration_recall,
     threedmatch_rmse_squared,
 )
+from dbenet_core.features import Features, compute_features
 from dbenet_core.matching import correspondences
-from dbenet_core.registration import Features, RegistrationResult, compute_features, register, register_features
+from dbenet_core.registration import RegistrationResult, register, register_features
 
 
 @dataclass

@@ -202,7 +202,8 @@ def run_trials(pairs: list[RealPair], descriptors: dict[str, dict[str, Registrat
                seed: int = 0, progress: bool = True) -> list[Trial]:
     """Register every pair at its recorded pose (pose 0) and at ``poses`` random ones with each
     descriptor (label -> {setting: config}); the target is described once per pair and descriptor."""
-    from dbenet_core.registration import compute_features, register_features
+    from dbenet_core.features import compute_features
+    from dbenet_core.registration import register_features
 
     trials = []
     bar = tqdm(total=len(pairs) * (poses + 1) * len(descriptors), desc="yardstick", unit="reg", disable=not progress)

@@ -42,8 +42,9 @@ from rclpy.signals import SignalHandlerOptions
 
 from dbenet_core.descriptors import set_torch_threads
 from dbenet_core.errors import InputError
+from dbenet_core.features import warm_up
 from dbenet_core.odometry import Odometry
-from dbenet_core.registration import register, warm_up
+from dbenet_core.registration import register
 from dbenet_ros.inputs import InputSubscription, LatestSlot, Scan
 from dbenet_ros.outputs import (
     ALIGNED_POINTS,

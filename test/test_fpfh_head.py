@@ -14,13 +14,13 @@ from scipy.spatial.transform import Rotation
 from dbenet_core.checkpoints import CheckpointError, load_model, save_checkpoint
 from dbenet_core.cli import main as cli_main
 from dbenet_core.config import ConfigError, DescriptorConfig, indoor
+from dbenet_core.features import compute_features
 from dbenet_core.fpfh import multiscale_fpfh
 from dbenet_core.geometry import transform_points
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.model.config import ModelConfigError
 from dbenet_core.model.fpfh_head import describe_histograms
 from dbenet_core.pointcloud import estimate_normals, estimate_viewpoint, voxel_downsample
-from dbenet_core.registration import compute_features
 from dbenet_core.training.train_head import HeadTrainingConfig, build_pairs, control_descriptors, nearest_inlier_ratio, train_head
 
 HEAD = {"fpfh_head_radius_factors": [5.0, 10.0], "fpfh_head_max_nn": [100, 100], "fpfh_head_hidden": 16,
@@ -182,7 +182,7 @@ def test_train_head_command_writes_the_model_with_its_head_and_refuses_bad_input
 
 
 def test_a_model_with_a_head_describes_sparse_and_flat_clouds_without_failing(tmp_path):
-    from dbenet_core.registration import RegistrationError
+    from dbenet_core.features import RegistrationError
 
     torch.manual_seed(0)
     weights_path, _ = save_checkpoint(build_model(dataclasses.replace(ModelConfig.indoor(), fpfh_weight=0.9, **HEAD)),

@@ -11,11 +11,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.features import RegistrationError
 from dbenet_core.localization.errors import MapError
 from dbenet_core.localization.map_files import PriorMap
 from dbenet_core.localization.submap_cache import CACHE_NPZ, cache_key, load_submaps, save_submaps
 from dbenet_core.localization.submaps import Submap, SubmapLayout, describe_submap, submap_keyframes
-from dbenet_core.registration import RegistrationError
 
 logger = logging.getLogger(__name__)
 

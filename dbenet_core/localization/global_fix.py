@@ -17,13 +17,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.features import Features
 from dbenet_core.geometry import change_frame, invert_transform, motion_magnitude, transform_points, within
 from dbenet_core.localization.localize_config import LocalizeConfig
 from dbenet_core.localization.map_files import PriorMap
 from dbenet_core.localization.submaps import Submap
 from dbenet_core.matching import nearest_neighbour_pairs
 from dbenet_core.pointcloud import random_sample_indices
-from dbenet_core.registration import Features, RegistrationResult, register_features
+from dbenet_core.registration import RegistrationResult, register_features
 
 
 @dataclass

@@ -19,13 +19,14 @@ from typing import Literal
 import numpy as np
 
 from dbenet_core.config import OdometryConfig, RegistrationConfig
+from dbenet_core.features import Features, compute_features, validate_points
 from dbenet_core.geometry import invert_transform, motion_magnitude, within
 from dbenet_core.localization.description import DescribedMap
 from dbenet_core.localization.global_fix import GlobalFix, fix_covariance, global_fix, overlap_distance
 from dbenet_core.localization.localize_config import LocalizeConfig
 from dbenet_core.localization.map_files import PriorMap
 from dbenet_core.localization.map_tracking import MapTrack, MapTracker
-from dbenet_core.registration import Features, compute_features, register_features, validate_points
+from dbenet_core.registration import register_features
 
 State = Literal["searching", "localised", "lost"]
 Estimator = Literal["global", "tracking"]

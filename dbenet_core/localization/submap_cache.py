@@ -29,10 +29,10 @@ import numpy as np
 
 from dbenet_core import __version__
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.features import Features
 from dbenet_core.file_hashes import sha256_of_file
 from dbenet_core.localization.map_files import TRAJECTORY_TUM, PriorMap
 from dbenet_core.localization.submaps import Submap, SubmapLayout
-from dbenet_core.registration import Features
 
 CACHE_NPZ, CACHE_JSON = "submaps.npz", "submaps.json"
 CACHE_FORMAT = "dbenet-submaps"

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.features import Features, compute_features
 from dbenet_core.geometry import invert_transform, transform_points
 from dbenet_core.localization.errors import MapError
 from dbenet_core.localization.map_files import PriorMap
-from dbenet_core.registration import Features, compute_features
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ def submap_keyframes(prior_map: PriorMap, layout: SubmapLayout) -> tuple[np.ndar
 
 def describe_submap(prior_map: PriorMap, index: int, pose: np.ndarray, stamp_ns: int | None, radius: float,
                     config: RegistrationConfig) -> Submap:
-    """Submap ``index`` at ``pose`` described by :func:`dbenet_core.registration.compute_features`
+    """Submap ``index`` at ``pose`` described by :func:`dbenet_core.features.compute_features`
     with ``config``. RegistrationError when it has too few points or keypoints to register against."""
     points = submap_points(prior_map, pose, radius)
     return Submap(index, pose, radius, stamp_ns, len(points), compute_features(points, config, f"submap {index}"))

@@ -18,10 +18,11 @@ from scipy.spatial import cKDTree
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.degeneracy import Degeneracy, find_degeneracy, point_to_plane_information, remap
+from dbenet_core.features import Features, compute_features
 from dbenet_core.geometry import invert_transform, motion_magnitude, within
 from dbenet_core.odometry.keyframes import GlobalKeyframe
 from dbenet_core.pointcloud import voxel_downsample
-from dbenet_core.registration import Features, RegistrationResult, compute_features, register_features
+from dbenet_core.registration import RegistrationResult, register_features
 from dbenet_core.tracking import Keyframe
 
 

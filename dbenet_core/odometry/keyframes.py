@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dbenet_core.registration import Features
+from dbenet_core.features import Features
 
 # Keyframes with learned features kept for recovery (the newest first) and the next check.
 GLOBAL_KEYFRAMES = 3

@@ -16,6 +16,7 @@ from collections import deque
 import numpy as np
 
 from dbenet_core.config import OdometryConfig, RegistrationConfig
+from dbenet_core.features import Features, compute_features
 from dbenet_core.geometry import change_frame, invert_transform, motion_magnitude, project_se3
 from dbenet_core.odometry.blind import BlindTravel
 from dbenet_core.odometry.checks import KeyframeChecks
@@ -24,7 +25,7 @@ from dbenet_core.odometry.motion import MotionModel, Prior
 from dbenet_core.odometry.recovery import Recovered, Recovery
 from dbenet_core.odometry.step import OdometryStep
 from dbenet_core.odometry.track import Tracked, track_scan
-from dbenet_core.registration import Features, compute_features, register_features
+from dbenet_core.registration import register_features
 from dbenet_core.tracking import Tracker, TrackResult
 
 
@@ -103,7 +104,7 @@ class Odometry:
                        times: np.ndarray | None = None) -> OdometryStep:
         """Register ``[N, 3]`` points (metres, sensor frame ``frame_id``) taken at ``stamp_s``
         seconds, with per-point ``times`` (s) when the cloud has them (deskewing, hybrid mode).
-        Raises :class:`~dbenet_core.registration.RegistrationError` on an unusable cloud."""
+        Raises :class:`~dbenet_core.features.RegistrationError` on an unusable cloud."""
         warnings: list[str] = []
         if stamp_s is not None and self._stamp is not None and stamp_s <= self._stamp:
             self.refused_stamps += 1

@@ -16,9 +16,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from dbenet_core.config import RegistrationConfig
+from dbenet_core.features import Features, compute_features
 from dbenet_core.geometry import change_frame, invert_transform, make_transform, transform_points
 from dbenet_core.odometry.keyframes import GlobalKeyframe
-from dbenet_core.registration import Features, RegistrationResult, compute_features, register_features
+from dbenet_core.registration import RegistrationResult, register_features
 from dbenet_core.tracking import Tracker, TrackResult
 
 

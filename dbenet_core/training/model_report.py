@@ -1,7 +1,7 @@
 """Evaluation of a trained model next to FPFH: feature matching and full registration on pairs.
 
 For every pair and descriptor (``dbenet`` with the given checkpoint, ``fpfh``) the same pipeline
-runs: :func:`dbenet_core.registration.compute_features` on both clouds, mutual nearest-neighbour
+runs: :func:`dbenet_core.features.compute_features` on both clouds, mutual nearest-neighbour
 matching, the inlier ratio of the matches under the ground truth (IR; a pair counts for FMR when
 IR > 5 %), then :func:`dbenet_core.registration.register_features` (RANSAC) and its rotation / translation
 errors. Real pairs come from ``../shared/data`` (3DMatch pairs for ``indoor``, the KITTI pair for
@@ -27,11 +27,12 @@ import numpy as np
 
 from dbenet_core.config import preset
 from dbenet_core.datasets.training_pairs import AugmentConfig, kitti_dataset, threedmatch_dataset
+from dbenet_core.features import compute_features
 from dbenet_core.geometry import transform_errors
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.matching import match_features
 from dbenet_core.metrics import FMR_INLIER_RATIO, MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
-from dbenet_core.registration import compute_features, register_features
+from dbenet_core.registration import register_features
 
 REAL_PAIRS = {
     "indoor": [

@@ -27,9 +27,10 @@ import numpy as np
 from tqdm import tqdm
 
 from dbenet_core.config import OdometryConfig, RegistrationConfig
+from dbenet_core.features import Features, compute_features
 from dbenet_core.geometry import invert_transform, transform_errors
 from dbenet_core.odometry import Odometry
-from dbenet_core.registration import Features, compute_features, register_features
+from dbenet_core.registration import register_features
 
 FEATURE_CACHE = 64
 # The scans an unlabelled bag yields may be sparse and uneven: the prior is kept (gated) across this

@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dbenet_core.config import preset
 from dbenet_core.geometry import invert_transform
 from compare_common import DriveRun, GICP_DISTANCE, Outcome, offset_guesses, outcome, relative, require_peer
+from dbenet_core.presets import preset
 
 
 @dataclass

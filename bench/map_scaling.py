@@ -37,7 +37,7 @@ import json, sys
 import torch
 torch.set_num_threads(1)
 import dataclasses
-from dbenet_core.config import preset
+from dbenet_core.presets import preset
 from dbenet_core.localization import describe_submaps, read_map
 config = preset("outdoor")
 config = config.replace(descriptor=dataclasses.replace(config.descriptor, name=sys.argv[2]))

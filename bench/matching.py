@@ -23,12 +23,12 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from dbenet_core.config import preset
 from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.features import compute_features
 from dbenet_core.io import read_points
 from dbenet_core.matching import nearest_neighbour_pairs
 from dbenet_core.pointcloud import random_sample_indices
+from dbenet_core.presets import preset
 
 DATA = shared_data_folder()
 PAIRS = (

@@ -54,7 +54,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dbenet_core.config import DescriptorConfig, OdometryConfig, preset  # noqa: E402
+from dbenet_core.config import DescriptorConfig, OdometryConfig  # noqa: E402
 from dbenet_core.descriptors import set_torch_threads  # noqa: E402
 from dbenet_core.geometry import invert_transform, motion_magnitude, scale_motion, skew  # noqa: E402
 from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
@@ -63,6 +63,7 @@ from dbenet_ros.outputs import ODOMETRY, OutputBuilder, OutputOptions  # noqa: E
 from dbenet_ros.sequential import ScanReport, SequentialStep  # noqa: E402
 from msg_tools.pointcloud2 import decode_pointcloud2, encode_pointcloud2  # noqa: E402
 from odometry_cases import CASES, GAP_SCANS, POOR_SCANS, Sequence, build, rate_agreement, recovery  # noqa: E402
+from dbenet_core.presets import preset
 
 SHORTFALL_TARGET_M = 0.2
 

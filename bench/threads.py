@@ -29,9 +29,9 @@ CASE = """
 import json, sys, time
 import numpy as np, torch
 torch.set_num_threads(int(sys.argv[1]))
-from dbenet_core.config import preset
 from dbenet_core.features import compute_features
 from dbenet_core.io import read_points
+from dbenet_core.presets import preset
 config, points = preset("outdoor"), read_points(sys.argv[2])
 compute_features(points, config)
 seconds = []

@@ -10,7 +10,7 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "RegistrationConfig": "dbenet_core.config",
-    "preset": "dbenet_core.config",
+    "preset": "dbenet_core.presets",
     "register": "dbenet_core.registration",
     "register_features": "dbenet_core.registration",
     "Features": "dbenet_core.features",

@@ -21,11 +21,11 @@ from typing import TYPE_CHECKING, Callable, Iterator, Sequence, get_args
 import numpy as np
 
 from dbenet_core import yardstick
-from dbenet_core.config import (PRESETS, ConfigError, DescriptorName, PresetChoice, RegistrationConfig, choose_preset,
-                                 preset, with_voxel_size)
+from dbenet_core.config import ConfigError, DescriptorName, RegistrationConfig
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
 from dbenet_core.localization import DEFAULT_MAP_VOXEL
 from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
+from dbenet_core.presets import PRESETS, PresetChoice, choose_preset, preset, with_voxel_size
 
 if TYPE_CHECKING:
     from dbenet_core.evaluation import BenchmarkReport

@@ -39,11 +39,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from dbenet_core.config import RegistrationConfig, preset
+from dbenet_core.config import RegistrationConfig
 from dbenet_core.datasets.paths import shared_data_folder
 from dbenet_core.descriptors import set_torch_threads
 from dbenet_core.geometry import transform_errors, transform_points
 from dbenet_core.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
+from dbenet_core.presets import preset
 
 REAL_GROUPS = ("3dmatch", "kinect", "kitti", "hilti", "hilti_wide")
 # "rooms": synthetic training-layout rooms, only for choosing a model's FPFH weight (bench/fpfh_weight.py)

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any, get_args
 
 from dbenet_core import config as core_config
+from dbenet_core import presets
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError
 from dbenet_ros.outputs import OutputOptions
@@ -220,7 +221,7 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
 )}
 
 PRESET_PARAMETER = ParameterSpec("preset", "Registration preset giving every registration default", "", "",
-                                 choices=tuple(core_config.PRESETS))
+                                 choices=tuple(presets.PRESETS))
 DEFAULT_PRESET = "outdoor"
 REGISTRATION_SECTIONS = tuple(field.name for field in dataclasses.fields(RegistrationConfig))
 
@@ -228,9 +229,9 @@ REGISTRATION_SECTIONS = tuple(field.name for field in dataclasses.fields(Registr
 def default_sections(preset: str, voxel_size: float | None = None) -> dict[str, Any]:
     """The default dataclass of every section: the preset's registration sections (at
     ``voxel_size`` metres when given), ``odometry``, ``outputs`` and ``node``."""
-    config = core_config.preset(preset)
+    config = presets.preset(preset)
     if voxel_size is not None:
-        config = core_config.with_voxel_size(config, voxel_size)
+        config = presets.with_voxel_size(config, voxel_size)
     sections = {name: getattr(config, name) for name in REGISTRATION_SECTIONS}
     return {**sections, "odometry": OdometryConfig(), "outputs": OutputOptions(), "node": NodeOptions()}
 

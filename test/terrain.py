@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.config import RegistrationConfig, indoor, with_voxel_size
+from dbenet_core.config import RegistrationConfig
 from dbenet_core.features import compute_features
 from dbenet_core.geometry import invert_transform, make_transform, transform_points
+from dbenet_core.presets import indoor, with_voxel_size
 
 
 VOXEL = 0.08

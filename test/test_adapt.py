@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from dbenet_core.cli import main as dbenet
-from dbenet_core.config import DescriptorConfig, preset
+from dbenet_core.config import DescriptorConfig
+from dbenet_core.presets import preset
 from dbenet_core.registration import register
 from dbenet_core.synthetic import generate_drive
 from dbenet_core.training.adapt_report import compare

@@ -150,7 +150,7 @@ def test_help_lists_every_subcommand(capsys):
 def test_options_left_out_keep_the_presets_values(command):
     """`dbenet eval 3dmatch` measures what `register` does: keypoints and seeds are the preset's."""
     from dbenet_core.cli import build_parser, config_from_args
-    from dbenet_core.config import preset
+    from dbenet_core.presets import preset
 
     for name in ("indoor", "outdoor"):
         assert config_from_args(build_parser().parse_args(command + ["--preset", name])) == preset(name)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dbenet_core.config import INDOOR_MAX_EXTENT, ConfigError, RegistrationConfig, choose_preset, preset
+from dbenet_core.config import ConfigError, RegistrationConfig
 from dbenet_core.errors import InputError
 from dbenet_core.io import read_points
+from dbenet_core.presets import INDOOR_MAX_EXTENT, choose_preset, preset
 
 
 def test_auto_preset_is_outdoor_for_a_kitti_scan_and_indoor_for_a_3dmatch_fragment(shared_data):

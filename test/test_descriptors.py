@@ -11,13 +11,14 @@ import pytest
 import torch
 
 from dbenet_core.checkpoints import load_model, save_checkpoint
-from dbenet_core.config import ConfigError, DescriptorConfig, with_voxel_size
+from dbenet_core.config import ConfigError, DescriptorConfig
 from dbenet_core.features import compute_features
 from dbenet_core.fpfh import fpfh_at, fuse_descriptors
 from dbenet_core.geometry import invert_transform, transform_points
 from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.model.config import ModelConfigError
 from dbenet_core.pointcloud import to_open3d
+from dbenet_core.presets import with_voxel_size
 from dbenet_core.registration import register_features
 
 from terrain import KNOWN_MOTION, fpfh_config, synthetic_terrain

@@ -10,7 +10,6 @@ import pytest
 from scipy.spatial import cKDTree
 
 from dbenet_core.cli import main
-from dbenet_core.config import indoor, outdoor
 from dbenet_core.datasets.kitti import write_sequence
 from dbenet_core.datasets.threedmatch import GroundTruthPair, ThreeDMatchTest, write_ground_truth
 from dbenet_core.estimation import point_to_point_information
@@ -20,6 +19,7 @@ from dbenet_core.geometry import transform_points
 from dbenet_core.io import read_points, read_transform, write_points
 from dbenet_core.matching import correspondences
 from dbenet_core.metrics import inlier_ratio
+from dbenet_core.presets import indoor, outdoor
 
 
 @pytest.fixture

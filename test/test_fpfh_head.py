@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from dbenet_core.checkpoints import CheckpointError, load_model, save_checkpoint
 from dbenet_core.cli import main as cli_main
-from dbenet_core.config import ConfigError, DescriptorConfig, indoor
+from dbenet_core.config import ConfigError, DescriptorConfig
 from dbenet_core.features import compute_features
 from dbenet_core.fpfh import multiscale_fpfh
 from dbenet_core.geometry import transform_points
@@ -21,6 +21,7 @@ from dbenet_core.model import ModelConfig, build_model
 from dbenet_core.model.config import ModelConfigError
 from dbenet_core.model.fpfh_head import describe_histograms
 from dbenet_core.pointcloud import estimate_normals, estimate_viewpoint, voxel_downsample
+from dbenet_core.presets import indoor
 from dbenet_core.training.train_head import HeadTrainingConfig, build_pairs, control_descriptors, nearest_inlier_ratio, train_head
 
 HEAD = {"fpfh_head_radius_factors": [5.0, 10.0], "fpfh_head_max_nn": [100, 100], "fpfh_head_hidden": 16,

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 from bag_helpers import write_clouds_bag
-from dbenet_core.config import ConfigError, preset
+from dbenet_core.config import ConfigError
 from dbenet_core.errors import InputError
 from dbenet_core.features import RegistrationError
 from dbenet_core.geometry import make_transform, transform_errors
 from dbenet_core.localization import (LocalizeConfig, Localizer, MapError, SubmapLayout, build_map, describe_submaps,
                                       read_map, write_map)
+from dbenet_core.presets import preset
 from dbenet_core.synthetic import generate_drive
 from dbenet_core.synthetic.sensors import Raycaster, SpinningLidar
 from dbenet_core.trajectory import Trajectory

@@ -14,7 +14,6 @@ import pytest
 
 from bag_helpers import write_clouds_bag
 from dbenet_core.cli import main as dbenet
-from dbenet_core.config import preset, with_voxel_size
 from dbenet_core.datasets.kitti import write_poses
 from dbenet_core.geometry import invert_transform
 from dbenet_core.io import read_points
@@ -23,6 +22,7 @@ from dbenet_core.localization import (MapError, PriorMap, SubmapLayout, build_ma
 from dbenet_core.localization import voxel_grid
 from dbenet_core.localization.submap_cache import CACHE_NPZ, cache_key
 from dbenet_core.localization.voxel_grid import VoxelGrid
+from dbenet_core.presets import preset, with_voxel_size
 from dbenet_core.synthetic import generate_drive
 from dbenet_core.trajectory import Trajectory, read_trajectory, write_tum
 

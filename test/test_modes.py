@@ -13,10 +13,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dbenet_core.config import RefineConfig, with_voxel_size
+from dbenet_core.config import RefineConfig
 from dbenet_core.estimation import fit_pose
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_points
 from dbenet_core.modes import alias_poses, strongest_mode
+from dbenet_core.presets import with_voxel_size
 from dbenet_core.ransac import ransac
 
 from terrain import KNOWN_MOTION, fpfh_config

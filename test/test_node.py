@@ -25,7 +25,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 
-from dbenet_core import config as core_config  # noqa: E402
+from dbenet_core import presets  # noqa: E402
 from dbenet_core.checkpoints import CheckpointError  # noqa: E402
 from dbenet_core.config import OdometryConfig  # noqa: E402
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_from_xyz_rpy, transform_points  # noqa: E402
@@ -324,7 +324,7 @@ def test_bad_parameters_refuse_to_start_with_an_error_naming_the_parameter(conte
 
 def test_parameters_map_to_their_configuration_fields_and_back() -> None:
     """Every parameter's default is its dataclass field's; a value set comes back from the configuration."""
-    outdoor = core_config.preset("outdoor")
+    outdoor = presets.preset("outdoor")
     assert node_parameters("outdoor", {}).registration == outdoor
     defaults = parameter_defaults("outdoor")
     assert defaults["ransac_distance"] == pytest.approx(outdoor.ransac_distance)
@@ -332,7 +332,7 @@ def test_parameters_map_to_their_configuration_fields_and_back() -> None:
     assert defaults["max_consecutive_rejections"] == OdometryConfig().max_consecutive_rejections
     assert defaults["max_markers"] == OutputOptions().max_markers and defaults["base_to_sensor"] == [0.0] * 6
     coarse = parameter_defaults("indoor", voxel_size=0.05)
-    assert coarse["ransac_distance"] == pytest.approx(core_config.preset("indoor").ransac.distance_factor * 0.05)
+    assert coarse["ransac_distance"] == pytest.approx(presets.preset("indoor").ransac.distance_factor * 0.05)
     changed = {"voxel_size": 0.1, "ransac_distance": 0.3, "max_points": 5000, "max_consecutive_rejections": 3,
                "base_frame": "base_link", "base_to_sensor": [0.5, 0.0, 1.5, 0.0, 0.1, 3.0], "publish_tf": False,
                "qos_depth": 4, "mode": "pair", "threads": 1}

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.config import DescriptorConfig, OdometryConfig, preset
+from dbenet_core.config import DescriptorConfig, OdometryConfig
 from dbenet_core.geometry import invert_transform, make_transform, motion_magnitude, transform_points
 from dbenet_core.odometry import Odometry
+from dbenet_core.presets import preset
 from dbenet_core.synthetic import generate_drive
 from dbenet_ros.outputs import step_status
 

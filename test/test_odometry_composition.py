@@ -16,9 +16,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dbenet_core import Odometry
-from dbenet_core.config import DescriptorConfig, OdometryConfig, preset
+from dbenet_core.config import DescriptorConfig, OdometryConfig
 from dbenet_core.geometry import invert_transform, make_transform, transform_points
 from dbenet_core.pointcloud import voxel_downsample
+from dbenet_core.presets import preset
 from dbenet_core.synthetic import SpinningLidar, generate_drive
 from dbenet_core.synthetic.sensors import Raycaster
 

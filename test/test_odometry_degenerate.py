@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from dbenet_core.config import DescriptorConfig, OdometryConfig, preset
+from dbenet_core.config import DescriptorConfig, OdometryConfig
 from dbenet_core.geometry import invert_transform, skew
+from dbenet_core.presets import preset
 from dbenet_core.synthetic import generate_degenerate
 from dbenet_ros.outputs import ODOMETRY, OutputOptions
 from dbenet_ros.sequential import SequentialStep

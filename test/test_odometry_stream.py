@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dbenet_core.config import DescriptorConfig, OdometryConfig, preset
+from dbenet_core.config import DescriptorConfig, OdometryConfig
 from dbenet_core.geometry import invert_transform, make_transform, motion_magnitude, project_se3, transform_points
 from dbenet_core.metrics import absolute_trajectory_error
 from dbenet_core.odometry import Odometry
 from dbenet_core.odometry.motion import MotionModel
+from dbenet_core.presets import preset
 from dbenet_core.synthetic import SpinningLidar, generate_drive
 from dbenet_core.synthetic.sensors import Raycaster
 from dbenet_ros.outputs import step_status

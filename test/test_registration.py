@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from dbenet_core.checkpoints import save_checkpoint
-from dbenet_core.config import DescriptorConfig, GateConfig, RefineConfig, preset, with_voxel_size
+from dbenet_core.config import DescriptorConfig, GateConfig, RefineConfig
 from dbenet_core.features import RegistrationError, compute_features, warm_up
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_points
 from dbenet_core.model import ModelConfig, build_model
+from dbenet_core.presets import preset, with_voxel_size
 from dbenet_core.registration import register, register_features
 
 from terrain import VOXEL, fpfh_config, synthetic_terrain, KNOWN_MOTION, terrain_pair, terrain_features  # noqa: F401 (fixtures)

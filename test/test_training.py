@@ -354,9 +354,9 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, capsys):
 def test_a_model_with_an_fpfh_weight_trains_on_the_descriptor_registration_computes(tmp_path):
     import json
 
-    from dbenet_core.config import preset
     from dbenet_core.descriptors import dbenet_features
     from dbenet_core.model import prepare_batch
+    from dbenet_core.presets import preset
     from dbenet_core.training.fused_descriptors import fpfh_settings, training_descriptors
     from dbenet_core.training.train_config import TrainingError
     from dbenet_core.training.trainer import build_datasets, train

@@ -41,10 +41,11 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.checkpoints import SHIPPED_MODELS, load_model, save_checkpoint
-from dbenet_core.config import RefineConfig, RegistrationConfig, preset
+from dbenet_core.config import RefineConfig, RegistrationConfig
 from dbenet_core.datasets.training_pairs import AugmentConfig, PairDataset, PairRecord
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError
 from dbenet_core.model import FREEZE_STRATEGIES
+from dbenet_core.presets import preset
 from dbenet_core.training.adapt_inputs import (
     AdaptInputError,
     BagScans,

@@ -15,10 +15,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from dbenet_core.config import RegistrationConfig, preset, with_voxel_size
+from dbenet_core.config import RegistrationConfig
 from dbenet_core.fpfh import fpfh_at, fpfh_part, network_scale
 from dbenet_core.model.config import ModelConfig
 from dbenet_core.pointcloud import to_open3d
+from dbenet_core.presets import preset, with_voxel_size
 
 
 def fpfh_settings(preset_name: str, model_config: ModelConfig) -> RegistrationConfig:

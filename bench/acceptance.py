@@ -27,9 +27,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dbenet_core import yardstick  # noqa: E402
 from dbenet_core.config import RegistrationConfig  # noqa: E402
 from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
+from dbenet_core.evaluation import yardstick  # noqa: E402
+from dbenet_core.evaluation.cli import add_trial_arguments, prepare  # noqa: E402
 from dbenet_core.gates import Evidence, check_gates  # noqa: E402
 
 MEASURED_ONLY = 1e9
@@ -77,7 +78,7 @@ def sweep_table(trials: list[yardstick.Trial], configs: dict[str, dict[str, Regi
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    yardstick.add_trial_arguments(parser)
+    add_trial_arguments(parser)
     parser.set_defaults(shared_data=shared_data_folder(), groups=["hilti", "hilti_wide", "kitti"], threads=1)
     parser.add_argument("--min-inliers-with-overlap", type=int, nargs="+", default=[6, 8, 10, 30])
     parser.add_argument("--min-overlap", type=float, nargs="+", default=[0.3])
@@ -86,7 +87,7 @@ def main() -> int:
                         default=[yardstick.HILTI_TEST_FRAMES.start, yardstick.HILTI_TEST_FRAMES.stop])
     parser.add_argument("--out", type=Path, help="write the trials here (JSON)")
     args = parser.parse_args()
-    pairs, configs = yardstick.prepare(args, range(*args.hilti_frames))
+    pairs, configs = prepare(args, range(*args.hilti_frames))
     measuring = {label: {setting: measured_only(config) for setting, config in settings.items()}
                  for label, settings in configs.items()}
     trials = yardstick.run_trials(pairs, measuring, args.poses, args.seed, not args.quiet)

@@ -21,9 +21,9 @@ from tqdm import tqdm
 from dbenet_core.checkpoints import CheckpointError
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.descriptors import DescriptorError, descriptor_model
+from dbenet_core.evaluation.metrics import absolute_trajectory_error, relative_pose_error
 from dbenet_core.features import compute_features
 from dbenet_core.io import read_points, read_transform
-from dbenet_core.metrics import absolute_trajectory_error, relative_pose_error
 from dbenet_core.odometry import Odometry
 from dbenet_core.presets import preset
 from dbenet_core.registration import register, register_features

@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from dbenet_core.evaluation.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION, kitti_success
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors
-from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION, kitti_success
 from dbenet_core.presets import preset
 
 

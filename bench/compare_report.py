@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from dbenet_core.metrics import KITTI_MAX_RRE_DEG, KITTI_MAX_RTE, PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
+from dbenet_core.evaluation.metrics import KITTI_MAX_RRE_DEG, KITTI_MAX_RTE, PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 from compare_cases import SCALING_JITTER
 from compare_common import GICP_DISTANCE
 

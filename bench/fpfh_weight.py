@@ -24,9 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dbenet_core import yardstick  # noqa: E402
 from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_core.descriptors import set_torch_threads  # noqa: E402
+from dbenet_core.evaluation import yardstick  # noqa: E402
 from dbenet_core.presets import preset  # noqa: E402
 
 TRAINING_FRAMES = range(0, 20)

@@ -56,8 +56,8 @@ sys.path.insert(0, str(ROOT))
 
 from dbenet_core.config import DescriptorConfig, OdometryConfig  # noqa: E402
 from dbenet_core.descriptors import set_torch_threads  # noqa: E402
+from dbenet_core.evaluation.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.geometry import invert_transform, motion_magnitude, scale_motion, skew  # noqa: E402
-from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.odometry import Odometry  # noqa: E402
 from dbenet_ros.outputs import ODOMETRY, OutputBuilder, OutputOptions  # noqa: E402
 from dbenet_ros.sequential import ScanReport, SequentialStep  # noqa: E402

@@ -23,12 +23,12 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dbenet_core import yardstick  # noqa: E402
 from dbenet_core.datasets.paths import shared_data_folder  # noqa: E402
 from dbenet_core.descriptors import set_torch_threads  # noqa: E402
+from dbenet_core.evaluation import yardstick  # noqa: E402
+from dbenet_core.evaluation.metrics import MATCH_INLIER_DISTANCE, inlier_ratio  # noqa: E402
 from dbenet_core.features import compute_features
 from dbenet_core.geometry import transform_points  # noqa: E402
-from dbenet_core.metrics import MATCH_INLIER_DISTANCE, inlier_ratio  # noqa: E402
 from dbenet_core.registration import register_features  # noqa: E402
 
 

@@ -20,15 +20,15 @@ from typing import TYPE_CHECKING, Callable, Iterator, Sequence, get_args
 
 import numpy as np
 
-from dbenet_core import yardstick
 from dbenet_core.config import ConfigError, DescriptorName, RegistrationConfig
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
+from dbenet_core.evaluation import cli as evaluation_cli
+from dbenet_core.evaluation.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 from dbenet_core.localization import DEFAULT_MAP_VOXEL
-from dbenet_core.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 from dbenet_core.presets import PRESETS, PresetChoice, choose_preset, preset, with_voxel_size
 
 if TYPE_CHECKING:
-    from dbenet_core.evaluation import BenchmarkReport
+    from dbenet_core.evaluation.benchmarks import BenchmarkReport
     from dbenet_core.registration import RegistrationResult
 
 LAZY_SUBCOMMANDS = {
@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_report_arguments(pairs, _eval_pairs)
 
     real = evaluation.add_parser("real", help="the real-data yardstick: dbenet next to FPFH on real pairs at random poses")
-    yardstick.add_arguments(real)
+    evaluation_cli.add_arguments(real)
     real.set_defaults(handler=_eval_real)
 
     mapping = commands.add_parser("map", help="build a prior map from a bag: map.pcd, trajectory_tum.txt, map.png "
@@ -311,14 +311,14 @@ def _print_report(report: BenchmarkReport, args: argparse.Namespace) -> int:
 
 
 def _eval_3dmatch(args: argparse.Namespace) -> int:
-    from dbenet_core.evaluation import evaluate_3dmatch
+    from dbenet_core.evaluation.benchmarks import evaluate_3dmatch
 
     report = evaluate_3dmatch(args.root, config_from_args(args), args.benchmark, args.scenes, args.max_pairs, not args.quiet)
     return _print_report(report, args)
 
 
 def _eval_kitti(args: argparse.Namespace) -> int:
-    from dbenet_core.evaluation import evaluate_kitti
+    from dbenet_core.evaluation.benchmarks import evaluate_kitti
 
     sequences = [f"{int(sequence):02d}" if sequence.isdigit() else sequence for sequence in args.sequences]
     report = evaluate_kitti(args.root, sequences, config_from_args(args), args.min_distance, args.max_pairs, not args.quiet)
@@ -326,7 +326,7 @@ def _eval_kitti(args: argparse.Namespace) -> int:
 
 
 def _eval_real(args: argparse.Namespace) -> int:
-    yardstick.run(args)
+    evaluation_cli.run(args)
     return EXIT_ACCEPTED
 
 
@@ -362,7 +362,7 @@ def _map(args: argparse.Namespace) -> int:
 
 
 def _eval_pairs(args: argparse.Namespace) -> int:
-    from dbenet_core.evaluation import evaluate_pairs
+    from dbenet_core.evaluation.benchmarks import evaluate_pairs
 
     def config_for(source: np.ndarray, target: np.ndarray) -> tuple[str, RegistrationConfig]:
         choice = choose_preset(source, target) if args.preset == "auto" else None

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbenet_core.metrics import ErrorStatistics, absolute_trajectory_error, relative_pose_error
+from dbenet_core.evaluation.metrics import ErrorStatistics, absolute_trajectory_error, relative_pose_error
 
 
 def _statistics(statistics: ErrorStatistics) -> dict[str, float]:

@@ -14,8 +14,8 @@ import json
 import numpy as np
 
 from dbenet_core.config import DescriptorConfig
+from dbenet_core.evaluation.metrics import absolute_trajectory_error
 from dbenet_core.geometry import invert_transform, transform_errors
-from dbenet_core.metrics import absolute_trajectory_error
 from dbenet_core.presets import preset
 from dbenet_core.training.adapt import AdaptConfig, held_out_mask, teacher_config
 from dbenet_core.training.adapt_inputs import poses_at_scans, read_pose_topic, read_scans

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.config import RefineConfig, RegistrationConfig
+from dbenet_core.evaluation.metrics import MATCH_INLIER_DISTANCE, inlier_ratio
 from dbenet_core.features import Features, compute_features
 from dbenet_core.geometry import invert_transform, transform_errors, transform_points
 from dbenet_core.io import read_points, read_transform
-from dbenet_core.metrics import MATCH_INLIER_DISTANCE, inlier_ratio
 from dbenet_core.presets import preset
 from dbenet_core.registration import register_features
 

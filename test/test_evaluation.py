@@ -13,12 +13,12 @@ from dbenet_core.cli import main
 from dbenet_core.datasets.kitti import write_sequence
 from dbenet_core.datasets.threedmatch import GroundTruthPair, ThreeDMatchTest, write_ground_truth
 from dbenet_core.estimation import point_to_point_information
-from dbenet_core.evaluation import evaluate_3dmatch, evaluate_kitti, kitti_pairs
+from dbenet_core.evaluation.benchmarks import evaluate_3dmatch, evaluate_kitti, kitti_pairs
+from dbenet_core.evaluation.metrics import inlier_ratio
 from dbenet_core.features import compute_features
 from dbenet_core.geometry import transform_points
 from dbenet_core.io import read_points, read_transform, write_points
 from dbenet_core.matching import correspondences
-from dbenet_core.metrics import inlier_ratio
 from dbenet_core.presets import indoor, outdoor
 
 

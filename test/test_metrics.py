@@ -16,8 +16,7 @@ from dbenet_core.datasets.threedmatch import (
     write_ground_truth,
 )
 from dbenet_core.estimation import point_to_point_information
-from dbenet_core.geometry import make_transform, transform_points
-from dbenet_core.metrics import (
+from dbenet_core.evaluation.metrics import (
     PairOutcome,
     absolute_trajectory_error,
     feature_match_recall,
@@ -29,6 +28,7 @@ from dbenet_core.metrics import (
     threedmatch_rmse_squared,
     umeyama_alignment,
 )
+from dbenet_core.geometry import make_transform, transform_points
 
 
 def rotation_z(degrees: float) -> np.ndarray:

@@ -28,8 +28,8 @@ from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 from dbenet_core import presets  # noqa: E402
 from dbenet_core.checkpoints import CheckpointError  # noqa: E402
 from dbenet_core.config import OdometryConfig  # noqa: E402
+from dbenet_core.evaluation.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_from_xyz_rpy, transform_points  # noqa: E402
-from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.synthetic import generate_drive  # noqa: E402
 from dbenet_core.odometry import OdometryStep  # noqa: E402
 from dbenet_ros.outputs import ODOMETRY, OutputBuilder, OutputOptions, twist_of  # noqa: E402

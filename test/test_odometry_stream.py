@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dbenet_core.config import DescriptorConfig, OdometryConfig
+from dbenet_core.evaluation.metrics import absolute_trajectory_error
 from dbenet_core.geometry import invert_transform, make_transform, motion_magnitude, project_se3, transform_points
-from dbenet_core.metrics import absolute_trajectory_error
 from dbenet_core.odometry import Odometry
 from dbenet_core.odometry.motion import MotionModel
 from dbenet_core.presets import preset

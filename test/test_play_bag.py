@@ -16,7 +16,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import rclpy  # noqa: E402
 
-from dbenet_core.metrics import absolute_trajectory_error  # noqa: E402
+from dbenet_core.evaluation.metrics import absolute_trajectory_error  # noqa: E402
 from dbenet_core.synthetic import generate_drive, write_kitti_sequence  # noqa: E402
 from dbenet_core.errors import EXIT_BAD_INPUT, InputError  # noqa: E402
 from dbenet_ros.play_bag import PlayOptions, main as play_bag_main, parse_remaps, play  # noqa: E402

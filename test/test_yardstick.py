@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from dbenet_core import yardstick
 from dbenet_core.cli import main as dbenet
 from dbenet_core.datasets.paths import shared_data_folder
+from dbenet_core.evaluation import yardstick
 from dbenet_core.geometry import motion_magnitude, transform_points
 
 SHARED = shared_data_folder()

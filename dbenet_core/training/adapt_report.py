@@ -23,13 +23,13 @@ import numpy as np
 from tqdm import tqdm
 
 from dbenet_core.config import RefineConfig, RegistrationConfig
+from dbenet_core.evaluation.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, absolute_trajectory_error, inlier_ratio
+from dbenet_core.evaluation.yardstick import random_pose
 from dbenet_core.geometry import invert_transform, transform_errors, transform_points
-from dbenet_core.metrics import MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, absolute_trajectory_error, inlier_ratio
 from dbenet_core.odometry import Odometry
 from dbenet_core.registration import register
 from dbenet_core.training.adapt_inputs import BagScans
 from dbenet_core.training.pseudo_poses import LEARNED_ODOMETRY, CheckedPair, PseudoTrajectory
-from dbenet_core.yardstick import random_pose
 
 NOISE = 0.05
 METRICS = ("inlier_ratio", "success", "ate_m")

@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from dbenet_core.datasets.training_pairs import AugmentConfig, kitti_dataset, threedmatch_dataset
+from dbenet_core.evaluation.metrics import FMR_INLIER_RATIO, MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
 from dbenet_core.features import compute_features
 from dbenet_core.geometry import transform_errors
 from dbenet_core.io import read_points, read_transform
 from dbenet_core.matching import match_features
-from dbenet_core.metrics import FMR_INLIER_RATIO, MATCH_INLIER_DISTANCE, SUCCESS_LIMITS, inlier_ratio
 from dbenet_core.presets import preset
 from dbenet_core.registration import register_features
 

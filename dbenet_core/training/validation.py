@@ -6,8 +6,8 @@ import numpy as np
 import torch
 
 from dbenet_core.datasets.training_pairs import PairDataset
+from dbenet_core.evaluation.metrics import feature_match_recall, inlier_ratio
 from dbenet_core.matching import match_features
-from dbenet_core.metrics import feature_match_recall, inlier_ratio
 from dbenet_core.model import prepare_batch
 from dbenet_core.training.batch_loss import split_clouds
 from dbenet_core.training.fused_descriptors import fpfh_settings, training_descriptors

@@ -19,10 +19,7 @@ from tqdm import tqdm
 
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.datasets.threedmatch import ThreeDMatchError, ThreeDMatchTest
-from dbenet_core.geometry import invert_transform, transform_errors
-from dbenet_core.io import read_points, read_transform
-from dbenet_core.io_records import PointCloudIOError
-from dbenet_core.metrics import (
+from dbenet_core.evaluation.metrics import (
     PAIR_MAX_ROTATION_DEG,
     PAIR_MAX_TRANSLATION,
     PairOutcome,
@@ -34,6 +31,9 @@ from dbenet_core.metrics import (
     threedmatch_rmse_squared,
 )
 from dbenet_core.features import Features, compute_features
+from dbenet_core.geometry import invert_transform, transform_errors
+from dbenet_core.io import read_points, read_transform
+from dbenet_core.io_records import PointCloudIOError
 from dbenet_core.matching import correspondences
 from dbenet_core.registration import RegistrationResult, register, register_features
 

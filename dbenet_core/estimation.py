@@ -10,6 +10,7 @@ deterministic; keypoint sampling (:mod:`dbenet_core.matching`) and RANSAC are se
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -114,36 +115,42 @@ def refine_point_to_plane(
     source_points: np.ndarray, target_points: np.ndarray, initial_guesses: list[np.ndarray], config: RegistrationConfig
 ) -> RefineEstimate:
     """Point-to-plane ICP of the source cloud onto the target cloud from each initial guess
-    (:func:`refine_each`); keeps the run with the highest fitness (ties: lower RMSE)."""
-    runs = refine_each(source_points, target_points, initial_guesses, config)
-    return max(runs, key=lambda run: (run.fitness, -run.inlier_rmse))
+    (:func:`refine_each`); keeps the run with the highest fitness (ties: lower RMSE). The information
+    matrix, of that run only, is Open3D's ``get_information_matrix_from_point_clouds`` at the ICP
+    distance, reordered to (x, y, z, roll, pitch, yaw)."""
+    import open3d as o3d
+
+    source_cloud, target_cloud, runs = _icp_runs(source_points, target_points, initial_guesses, config)
+    best = max(runs, key=lambda run: (run.fitness, -run.inlier_rmse))
+    information = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
+        source_cloud, target_cloud, config.refine_distance, best.transformation
+    )
+    return RefineEstimate(np.array(best.transformation), float(best.fitness), float(best.inlier_rmse),
+                          open3d_to_xyzrpy(information))
 
 
 def refine_each(
     source_points: np.ndarray, target_points: np.ndarray, initial_guesses: list[np.ndarray], config: RegistrationConfig
-) -> list[RefineEstimate]:
-    """Point-to-plane ICP of ``[N, 3]`` source points onto ``[M, 3]`` target points (metres; target
-    normals estimated once at ``refine.normal_radius_factor`` x voxel) from each 4 x 4 initial
-    guess ``T_target_source``, one result per guess. The information matrix is Open3D's
-    ``get_information_matrix_from_point_clouds`` at the ICP distance, reordered to (x, y, z, roll, pitch, yaw)."""
+) -> list[np.ndarray]:
+    """The 4 x 4 ``T_target_source`` that point-to-plane ICP of ``[N, 3]`` source points onto
+    ``[M, 3]`` target points (metres) reaches from each initial guess, one per guess."""
+    return [np.array(run.transformation) for run in _icp_runs(source_points, target_points, initial_guesses, config)[2]]
+
+
+def _icp_runs(source_points: np.ndarray, target_points: np.ndarray, initial_guesses: list[np.ndarray],
+              config: RegistrationConfig) -> tuple[Any, Any, list[Any]]:
+    """The two Open3D clouds (target normals estimated once at ``refine.normal_radius_factor`` x
+    voxel) and Open3D's ICP result from each guess, at ``config.refine_distance``."""
     import open3d as o3d
 
     registration = o3d.pipelines.registration
-    distance = config.refine_distance
     source_cloud, target_cloud = to_open3d(source_points), to_open3d(target_points)
     estimate_normals(target_cloud, config.refine.normal_radius_factor * config.voxel_size, config.refine.normal_max_nn)
     criteria = registration.ICPConvergenceCriteria(max_iteration=config.refine.max_iterations)
-    runs = []
-    for guess in initial_guesses:
-        run = registration.registration_icp(
-            source_cloud, target_cloud, distance, guess, registration.TransformationEstimationPointToPlane(), criteria
-        )
-        information = registration.get_information_matrix_from_point_clouds(
-            source_cloud, target_cloud, distance, run.transformation
-        )
-        runs.append(RefineEstimate(np.array(run.transformation), float(run.fitness), float(run.inlier_rmse),
-                                   open3d_to_xyzrpy(information)))
-    return runs
+    runs = [registration.registration_icp(source_cloud, target_cloud, config.refine_distance, guess,
+                                          registration.TransformationEstimationPointToPlane(), criteria)
+            for guess in initial_guesses]
+    return source_cloud, target_cloud, runs
 
 
 def open3d_to_xyzrpy(information: np.ndarray) -> np.ndarray:

@@ -83,7 +83,7 @@ def strongest_mode(fit: Fit, source_points: np.ndarray, target_points: np.ndarra
         guesses.append(pose)
     if refined:
         guesses += alias_poses(fit, source_points, target_points, config)
-        guesses = [run.transformation for run in refine_each(sample, target_points, guesses, config)] if guesses else []
+        guesses = refine_each(sample, target_points, guesses, config) if guesses else []
     poses = [fit.transformation] + guesses
     overlaps = [_overlap(tree, transform_points(sample, candidate), distance) for candidate in poses]
     best = int(np.argmax(overlaps))

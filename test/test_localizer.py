@@ -6,8 +6,6 @@ FPFH on the synthetic street (fast, no network); the shipped outdoor model on th
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -16,50 +14,23 @@ from dbenet_core.config import ConfigError
 from dbenet_core.errors import InputError
 from dbenet_core.features import RegistrationError
 from dbenet_core.geometry import make_transform, transform_errors
-from dbenet_core.localization import (LocalizeConfig, Localizer, MapError, SubmapLayout, build_map, describe_submaps,
-                                      read_map, write_map)
+from dbenet_core.localization import LocalizeConfig, Localizer, MapError, build_map, describe_submaps, read_map, write_map
 from dbenet_core.presets import preset
-from dbenet_core.synthetic import generate_drive
-from dbenet_core.synthetic.sensors import Raycaster, SpinningLidar
 from dbenet_core.trajectory import Trajectory
 from dbenet_ros.localize_replay import replay_localize
 from dbenet_ros.replay import main as replay_main
+from street_map import build_street, fpfh_outdoor, other_street, second_pass
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 SCANS = 24  # at 2 Hz and 10 m/s: a street of about 110 m
-LAYOUT = SubmapLayout(spacing=10.0, radius=30.0)
-SECOND_PASS = make_transform(np.eye(3), [2.5, 1.5, 0.0])  # the second pass, in the first pass's sensor frame
 FIX_LIMITS = (0.3, 2.0)  # m, deg: the issue's target for a first fix
-
-
-def fpfh_outdoor():
-    config = preset("outdoor")
-    return config.replace(descriptor=dataclasses.replace(config.descriptor, name="fpfh"))
-
-
-def stamps_of(times: np.ndarray) -> list[int]:
-    return [10**9 + round(float(t) * 1e9) for t in times]
 
 
 @pytest.fixture(scope="module")
 def street(tmp_path_factory):
     """(drive, prior map, described map): the first pass mapped at 0.1 m from its true poses."""
-    drive = generate_drive(num_scans=SCANS, seed=3, rate_hz=2.0, azimuth_resolution_deg=0.72)
-    folder = tmp_path_factory.mktemp("street")
-    stamps = stamps_of(drive.times)
-    write_clouds_bag(folder / "bag", drive.scans, stamps)
-    build = build_map(folder / "bag", fpfh_outdoor(), poses=Trajectory(stamps, drive.poses), voxel=0.1)
-    write_map(folder / "map", build)
-    prior_map = read_map(folder / "map")
-    return drive, prior_map, describe_submaps(prior_map, fpfh_outdoor(), layout=LAYOUT)
-
-
-def second_pass(drive, indices) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(scan [N, 3], true T_map_sensor) of the second pass at the first pass's ``indices``."""
-    lidar, raycaster, rng = SpinningLidar(azimuth_resolution_deg=0.72), Raycaster(drive.mesh), np.random.default_rng(1)
-    poses = [drive.poses[i] @ SECOND_PASS for i in indices]
-    return [(lidar.scan(raycaster, pose, rng)[:, :3], pose) for pose in poses]
+    return build_street(tmp_path_factory.mktemp("street"), SCANS)
 
 
 def localizer(street, **settings) -> Localizer:
@@ -128,7 +99,7 @@ def test_a_kidnap_is_detected_and_no_wrong_pose_is_published(street) -> None:
 
 
 def test_a_scan_from_outside_the_map_stays_searching_without_a_pose(street) -> None:
-    elsewhere = generate_drive(num_scans=2, seed=11, rate_hz=2.0, azimuth_resolution_deg=0.72)
+    elsewhere = other_street(2)
     loc = localizer(street)
     for k, scan in enumerate(elsewhere.scans):
         step = loc.step(scan[:, :3], 100.0 + 0.5 * k)

@@ -106,10 +106,24 @@ def _read_metadata(json_path: Path) -> dict[str, Any]:
     return read_format_json(json_path, FORMAT_NAME, FORMAT_VERSION, CheckpointError)
 
 
+def _metadata_of(name_or_path: str | Path) -> dict[str, Any]:
+    stem = WEIGHTS_DIR / str(name_or_path) if str(name_or_path) in SHIPPED_MODELS else name_or_path
+    return _read_metadata(_paths(stem)[1])
+
+
 def read_provenance(name_or_path: str | Path) -> dict[str, Any]:
     """The ``provenance`` record of a shipped model name or a checkpoint path (empty when absent)."""
-    stem = WEIGHTS_DIR / str(name_or_path) if str(name_or_path) in SHIPPED_MODELS else name_or_path
-    return _read_metadata(_paths(stem)[1]).get("provenance", {})
+    return _metadata_of(name_or_path).get("provenance", {})
+
+
+def model_config(name_or_path: str | Path) -> ModelConfig:
+    """The network configuration of a shipped model name or a checkpoint path (its JSON's
+    ``config``), read without loading the weights; lengths in metres."""
+    try:
+        return ModelConfig.from_dict(_metadata_of(name_or_path)["config"])
+    except (ModelConfigError, KeyError, TypeError) as error:
+        raise CheckpointError(f"the metadata of model {str(name_or_path)!r} holds an invalid model "
+                              f"configuration: {error}") from None
 
 
 def model_files(name_or_path: str | Path) -> tuple[Path, Path]:
@@ -135,11 +149,7 @@ def load_model(name_or_path: str | Path, device: str | torch.device = "cpu") -> 
     mode on ``device``. Raises :class:`CheckpointError` for an unknown or unavailable device."""
     device = validate_device(device)
     weights_path, json_path = model_files(name_or_path)
-    meta = _read_metadata(json_path)
-    try:
-        model = build_model(ModelConfig.from_dict(meta["config"]))
-    except (ModelConfigError, KeyError, TypeError) as error:
-        raise CheckpointError(f"{json_path} holds an invalid model configuration: {error}") from None
+    model = build_model(model_config(json_path))
     try:
         tensors = load_file(str(weights_path))
     except (SafetensorError, OSError) as error:

@@ -71,6 +71,10 @@ class DescriptorConfig:
     cloud's frame origin, the sensor of a scan in its own frame. ``estimate``:
     :func:`dbenet_core.pointcloud.estimate_viewpoint`, for clouds whose frame is not the camera's
     (fragments re-posed or fused in a map frame); the ``indoor`` preset's choice.
+
+    ``rescale``: the ``dbenet`` descriptor at a voxel size other than the model's (its JSON's
+    ``voxel_size``) scales the cloud by model voxel / voxel, so the network sees the geometry at
+    another scale; False refuses such a mismatch (a preset takes its model's voxel).
     """
 
     name: DescriptorName = "dbenet"
@@ -83,9 +87,12 @@ class DescriptorConfig:
     fpfh_max_nn_feature: int = 100
     fpfh_weight: float | None = None
     viewpoint: ViewpointMode = "origin"
+    rescale: bool = False
 
     def __post_init__(self) -> None:
         _check_optional_count("descriptor.threads", self.threads)
+        if not isinstance(self.rescale, bool):
+            raise ConfigError(f"descriptor.rescale must be true or false, got {self.rescale!r}")
         check_viewpoint_mode("descriptor.viewpoint", self.viewpoint)
         if self.fpfh_weight is not None and not 0.0 <= self.fpfh_weight < 1.0:
             raise ConfigError(f"descriptor.fpfh_weight must be None or in [0, 1), got {self.fpfh_weight!r}")

@@ -9,6 +9,7 @@ in the same frame as the input points.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from typing import Callable
 
@@ -68,6 +69,7 @@ def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: n
     except ImportError as error:
         raise DescriptorError(f"descriptor 'dbenet' is unavailable: the network does not import ({error})") from error
     model = descriptor_model(config)
+    check_model_voxel(model.config.voxel_size, config)
     keypoints, network = extract_features(model, np.asarray(points, dtype=np.float32), voxel_size=config.voxel_size,
                                           keypoints="centroid")
     weight = config.descriptor.fpfh_weight
@@ -75,6 +77,18 @@ def dbenet_features(points: np.ndarray, config: RegistrationConfig, viewpoint: n
     if weight == 0.0:
         return keypoints, network
     return keypoints, fuse_descriptors(network, invariant_part(model, keypoints, config, viewpoint), weight)
+
+
+def check_model_voxel(model_voxel: float, config: RegistrationConfig) -> None:
+    """Refuse (DescriptorError) describing at ``config``'s voxel with a model trained at
+    ``model_voxel`` (metres) unless ``config.descriptor.rescale``: the cloud would be scaled and
+    the network would see the geometry at another size."""
+    if config.descriptor.rescale or math.isclose(model_voxel, config.voxel_size, rel_tol=1e-6):
+        return
+    raise DescriptorError(
+        f"the model {config.descriptor.model!r} was trained at {model_voxel:g} m voxels but the voxel size is "
+        f"{config.voxel_size:g} m; use {model_voxel:g} m, or set descriptor.rescale to describe "
+        f"the cloud scaled by {model_voxel / config.voxel_size:.3g}")
 
 
 def descriptor_model(config: RegistrationConfig):

@@ -1,13 +1,15 @@
 """The named presets of :class:`~dbenet_core.config.RegistrationConfig` and ``--preset auto``.
 
-Presets (../shared/DESIGN.md section 3):
-- ``indoor``: 3DMatch-like depth fragments, voxel 0.025 m, RANSAC distance 1.5 x voxel, ransac_n 3.
-- ``outdoor``: KITTI-like LiDAR scans, voxel 0.3 m, RANSAC distance 1.0 x voxel, ransac_n 4,
-  point-to-plane ICP refinement on (RANSAC on 0.3 m voxels under-estimates a motion).
+Presets (../shared/DESIGN.md section 3), each at the voxel its shipped model was trained at (read
+from the model's JSON, :func:`dbenet_core.checkpoints.model_config`):
+- ``indoor``: 3DMatch-like depth fragments (the ``indoor`` model: 0.025 m), RANSAC distance
+  1.5 x voxel, ransac_n 3.
+- ``outdoor``: KITTI-like LiDAR scans (the ``outdoor`` model: 0.3 m), RANSAC distance 1.0 x voxel,
+  ransac_n 4, point-to-plane ICP refinement on (RANSAC on 0.3 m voxels under-estimates a motion).
 
 :func:`choose_preset` picks one from the clouds' extent and spacing; :func:`with_voxel_size`
-moves a preset to another voxel size. The measurements behind these values are in
-docs/PRESETS.md.
+moves a preset to another voxel size, :func:`with_model` to another model (and its voxel). The
+measurements behind these values are in docs/PRESETS.md.
 """
 
 from __future__ import annotations
@@ -16,19 +18,20 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from dbenet_core.checkpoints import model_config
 from dbenet_core.config import (ConfigError, DescriptorConfig, GateConfig, MatchConfig, RansacConfig, RefineConfig,
                                 RegistrationConfig, VoxelConfig)
 
 
 def indoor() -> RegistrationConfig:
-    """Preset for 3DMatch-like indoor fragments (voxel 0.025 m); normals face an estimated viewpoint
+    """Preset for 3DMatch-like indoor fragments (the indoor model's voxel); normals face an estimated viewpoint
     (``descriptor.viewpoint``), so re-posed or map-frame fragments describe as in the camera frame.
 
     10000 keypoints per fragment: with 5000, fewer estimates pass the 30-inlier gate on real
     3DMatch pairs (docs/PRESETS.md).
     """
     return RegistrationConfig(
-        voxel=VoxelConfig(voxel_size=0.025),
+        voxel=VoxelConfig(voxel_size=model_config("indoor").voxel_size),
         descriptor=DescriptorConfig(model="indoor", viewpoint="estimate"),
         match=MatchConfig(num_keypoints=10_000),
         ransac=RansacConfig(distance_factor=1.5, ransac_n=3),
@@ -36,9 +39,9 @@ def indoor() -> RegistrationConfig:
 
 
 def outdoor() -> RegistrationConfig:
-    """Preset for KITTI-like LiDAR scans (voxel 0.3 m)."""
+    """Preset for KITTI-like LiDAR scans (the outdoor model's voxel)."""
     return RegistrationConfig(
-        voxel=VoxelConfig(voxel_size=0.3, min_range=2.0, max_range=80.0),
+        voxel=VoxelConfig(voxel_size=model_config("outdoor").voxel_size, min_range=2.0, max_range=80.0),
         descriptor=DescriptorConfig(model="outdoor"),
         ransac=RansacConfig(distance_factor=1.0, ransac_n=4),
         refine=RefineConfig(method="point_to_plane"),
@@ -112,3 +115,12 @@ def with_voxel_size(config: RegistrationConfig, voxel_size: float) -> Registrati
     if not voxel_size > 0:
         raise ConfigError(f"voxel_size must be positive, got {voxel_size}")
     return config.replace(voxel=dataclasses.replace(config.voxel, voxel_size=float(voxel_size)))
+
+
+def with_model(config: RegistrationConfig, model: str, voxel_size: float | None = None) -> RegistrationConfig:
+    """Copy of ``config`` describing with ``model`` (a shipped name or a checkpoint path) at the voxel
+    the model was trained at, or at ``voxel_size`` (metres) when given (which the ``dbenet``
+    descriptor refuses unless ``descriptor.rescale``). CheckpointError when the model's metadata
+    cannot be read."""
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(model)))
+    return with_voxel_size(config, model_config(model).voxel_size if voxel_size is None else voxel_size)

@@ -36,7 +36,7 @@ def fused_checkpoint(tmp_path_factory):
 def dbenet_config(model: str, fpfh_weight: float | None = None):
     config = with_voxel_size(fpfh_config(), 0.1)
     return config.replace(descriptor=dataclasses.replace(config.descriptor, name="dbenet", model=model,
-                                                         fpfh_weight=fpfh_weight))
+                                                         fpfh_weight=fpfh_weight, rescale=True))
 
 
 def test_the_model_weight_fuses_unit_fpfh_with_the_network(fused_checkpoint):

@@ -116,7 +116,7 @@ def test_the_dbenet_descriptor_of_a_model_with_a_head_is_the_weighted_head_and_n
     weights_path, _ = save_checkpoint(model, tmp_path / "head")
     cloud = room_interior(count=15000) * 0.5  # about 2 x 1.5 m: a fragment-sized cloud at 0.025 m voxels
     config = indoor()
-    config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(weights_path)),
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(weights_path), rescale=True),
                             voxel=dataclasses.replace(config.voxel, voxel_size=0.05))
     features = compute_features(cloud, config)
     network = compute_features(cloud, config.replace(descriptor=dataclasses.replace(config.descriptor, fpfh_weight=0.0)))

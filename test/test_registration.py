@@ -117,7 +117,8 @@ def test_dbenet_descriptor_with_a_random_network_checkpoint(tmp_path):
     model = build_model(ModelConfig.indoor())
     weights_path, _ = save_checkpoint(model, tmp_path / "random_indoor")
     config = with_voxel_size(fpfh_config(), 0.1)
-    config = config.replace(descriptor=dataclasses.replace(config.descriptor, name="dbenet", model=str(weights_path)))
+    config = config.replace(descriptor=dataclasses.replace(config.descriptor, name="dbenet", model=str(weights_path),
+                                                           rescale=True))
     small = synthetic_terrain(count=3000)
     features = compute_features(small, config)
     assert features.descriptors.shape == (len(features.keypoints), 32)

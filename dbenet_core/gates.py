@@ -35,6 +35,11 @@ class Evidence:
     ambiguity: float | None = None
 
 
+def overlap_count(overlap: float, points: int) -> int:
+    """The number of keypoints an ``overlap`` fraction of ``points`` keypoints is."""
+    return int(round(overlap * points))
+
+
 def check_gates(evidence: Evidence, prior: np.ndarray | None, config: RegistrationConfig) -> str | None:
     """The first gate the estimate fails, as a message naming it, or None when it passes all.
 

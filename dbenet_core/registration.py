@@ -26,7 +26,7 @@ import numpy as np
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.estimation import covariance_from_information, fit_pose
 from dbenet_core.features import Features, centre_of, compute_features
-from dbenet_core.gates import Evidence, check_gates
+from dbenet_core.gates import Evidence, check_gates, overlap_count
 from dbenet_core.geometry import change_frame, make_transform
 from dbenet_core.matching import correspondences
 from dbenet_core.modes import strongest_mode
@@ -66,7 +66,7 @@ class RegistrationResult:
     @property
     def overlap_points(self) -> int:
         """Source keypoints within the inlier distance of a target keypoint: ``fitness`` x M."""
-        return int(round(self.fitness * len(self.source_keypoints)))
+        return overlap_count(self.fitness, len(self.source_keypoints))
 
     @property
     def num_correspondences(self) -> int:
@@ -174,7 +174,7 @@ def register_features(
     transformation = _translation(target_origin) @ local @ _translation(-source_origin)
     # a motion about the centred target frame, expressed about its origin
     covariance = change_frame(fit.covariance(), _translation(target_origin))
-    evidence = Evidence(transformation, fit.num_inliers, fit.fitness, int(round(fit.fitness * len(source_local))),
+    evidence = Evidence(transformation, fit.num_inliers, fit.fitness, overlap_count(fit.fitness, len(source_local)),
                         fit.inlier_rmse, ambiguity)
     reason = check_gates(evidence, prior, config)
     timings["total"] = time.perf_counter() - started

@@ -6,6 +6,9 @@ FPFH on the synthetic street (fast, no network); the shipped outdoor model on th
 
 from __future__ import annotations
 
+import json
+import shutil
+
 import numpy as np
 import pytest
 
@@ -78,24 +81,37 @@ def test_an_initial_pose_is_tracked_from_and_a_wrong_one_is_not_believed(street)
         assert far.state == "lost"
 
 
-def test_a_kidnap_is_detected_and_no_wrong_pose_is_published(street) -> None:
-    """Carried 60 m along the street between two scans: tracking refuses the scan (GICP lays it on
-    the old place with 0.7 of its points near the map, below min_tracking_overlap) and the
-    localiser is lost. Relocalising there within 3 scans is not met yet (the submap ranking puts
-    the wrong submaps first on this street: docs/LOCALIZATION.md), so it is not asserted."""
+def test_a_kidnap_is_relocalised_within_three_scans_and_no_wrong_pose_is_published(street) -> None:
+    """Carried 60 m along the street between two scans: tracking refuses the scan (a jump from the
+    prior, or GICP laying it on the old place with too few of its points near the map) and the
+    global search relocalises within 3 scans (here on the first: the place search ranks the
+    submaps around the new place first). A kidnap to scans 8-10 is not relocalised with FPFH (too
+    few inliers against the right submaps: docs/LOCALIZATION.md); no wrong pose either way."""
     drive = street[0]
     loc = localizer(street)
-    before, after = second_pass(drive, range(2, 5)), second_pass(drive, range(16, 18))
+    before, after = second_pass(drive, range(2, 5)), second_pass(drive, range(16, 19))
     steps = [(loc.step(scan, 100.0 + 0.5 * k), truth) for k, (scan, truth) in enumerate(before + after)]
     assert all(step.accepted for step, _ in steps[:3])
-    kidnapped = steps[3]
-    assert any(note.startswith("lost: tracking failed") for note in kidnapped[0].notes) or kidnapped[0].estimator == "global"
+    assert any(note.startswith("lost: tracking failed") for note in steps[3][0].notes) or steps[3][0].estimator == "global"
+    assert any(step.estimator == "global" for step, _ in steps[3:6]), [step.reason for step, _ in steps[3:]]
     for step, truth in steps:
         if step.accepted:
             rotation, translation = errors(step, truth)
             assert translation <= FIX_LIMITS[0] and rotation <= FIX_LIMITS[1], step.notes
         else:
             assert step.state == "lost" and step.covariance is None and step.reason
+
+
+def test_an_asynchronous_check_is_taken_at_a_later_scan_outside_the_scans_time(street) -> None:
+    drive = street[0]
+    loc = localizer(street, check_every=3, check_asynchronous=True)
+    scans = second_pass(drive, range(2, 7))
+    steps = [loc.step(scan, 100.0 + 0.5 * k) for k, (scan, _) in enumerate(scans[:-1])]
+    loc.close()  # waits for the check in flight (submitted on the fourth scan): the next scan takes its outcome
+    steps.append(loc.step(scans[-1][0], 102.0))
+    assert all(step.accepted for step in steps), [step.reason for step in steps]
+    assert not any("check" in step.timings for step in steps)
+    assert [note for note in steps[-1].notes if note.startswith("check")], steps[-1].notes  # its outcome, late
 
 
 def test_a_scan_from_outside_the_map_stays_searching_without_a_pose(street) -> None:
@@ -117,12 +133,40 @@ def test_bad_input_gives_a_clear_error(tmp_path, street) -> None:
         read_map(damaged)
     with pytest.raises(ConfigError, match="localize.candidates"):
         LocalizeConfig(candidates=0)
-    with pytest.raises(ConfigError, match="local_map_refresh"):
-        LocalizeConfig(local_map_radius=5.0, local_map_refresh=10.0)
+    with pytest.raises(ConfigError, match="localize.rival_score"):
+        LocalizeConfig(rival_score=1.5)
+    with pytest.raises(ConfigError, match="localize.check_asynchronous"):
+        LocalizeConfig(check_asynchronous=1)
     loc = localizer(street)
     with pytest.raises(RegistrationError):
         loc.step(np.full((10, 3), np.nan), 1.0)
+    scan, _ = second_pass(street[0], [3])[0]
+    with pytest.raises(RegistrationError, match="not in metres"):
+        loc.step(scan * 1000.0, 1.0)  # millimetres
     assert loc.state == "searching"
+
+
+def test_a_map_in_another_unit_or_frame_is_refused(tmp_path, street) -> None:
+    from dbenet_core.io_pcd import write_pcd
+
+    prior_map = street[1]
+    assert read_map(prior_map.path.parent, frame=prior_map.frame).frame == prior_map.frame
+    with pytest.raises(MapError, match="not 'odom' as expected"):
+        read_map(prior_map.path.parent, frame="odom")
+    folder = tmp_path / "millimetres"
+    shutil.copytree(prior_map.path.parent, folder)
+    write_pcd(folder / "map.pcd", prior_map.points * 1000.0)
+    with pytest.raises(MapError, match="another unit"):
+        read_map(folder)  # map.json's 0.1 m voxel against points 60-80 apart
+    alone = tmp_path / "alone.pcd"
+    write_pcd(alone, prior_map.points * 1000.0)
+    with pytest.raises(MapError, match="not in metres"):
+        read_map(alone)
+    metadata = json.loads((folder / "map.json").read_text())
+    write_pcd(folder / "map.pcd", prior_map.points)
+    (folder / "map.json").write_text(json.dumps({**metadata, "voxel_m": 1.0}))
+    with pytest.raises(MapError, match="another unit"):
+        read_map(folder)  # a map.json that is not this map's
 
 
 def test_replay_localize_writes_the_map_frame_trajectory_and_metrics(tmp_path, street) -> None:
@@ -182,5 +226,5 @@ def test_real_walk_scans_left_out_of_the_map_are_localised(tmp_path, shared_data
           f"{np.median(found[:, 1]):.2f} / {found[:, 1].max():.2f} deg; fix time p50 / max {np.median(seconds):.1f} / "
           f"{max(seconds):.1f} s; refused: {refusals}")
     # 2026-12-23: 15 fixes of 18 (70, 75, 80 refused: too few inliers), within 0.05 m / 0.2 deg of the LIO
-    # poses, 7-18 s each on the 2 shared cores
+    # poses; 3.1 s p50, 6.2 s max each with the place ranking (was 6.6 / 17.6 s) on the 2 shared cores
     assert wrong == 0 and fixes >= 15 and found[:, 0].max() < 0.1

@@ -10,7 +10,8 @@ Files in the map folder (:data:`MAP_FILES`):
 - ``map.png``: the map seen from above with the trajectory (:mod:`.map_figure`).
 
 :func:`read_map` needs only ``map.pcd``: a map made elsewhere reads with frame "map", no voxel
-size and no trajectory.
+size and no trajectory. It refuses a map in another unit (:func:`check_scale`: the points' spacing
+against map.json's voxel, or against metres without one) and, when asked, in another frame.
 """
 
 from __future__ import annotations
@@ -36,6 +37,14 @@ MAP_PCD, TRAJECTORY_TUM, MAP_JSON, MAP_PNG = "map.pcd", "trajectory_tum.txt", "m
 MAP_FILES = (MAP_PCD, TRAJECTORY_TUM, MAP_JSON, MAP_PNG)
 FORMAT_NAME = "dbenet-map"
 FORMAT_VERSION = 1
+SPACING_SAMPLE = 1000
+"""Map points (seeded) whose nearest neighbour measures the map's point spacing."""
+SPACING_LIMITS = (0.25, 4.0)
+"""x map.json's voxel: the median spacing of a voxel map's points (one point a voxel, the mean of
+its points: 0.6-0.8 voxel measured on the street and Hilti maps) outside which its points are not
+in the voxel's unit."""
+MAX_SPACING = 5.0
+"""m: the largest median spacing of a map without map.json (a map in millimetres of 0.1 m voxels: 100)."""
 
 
 @dataclass
@@ -112,11 +121,12 @@ def write_map(out_dir: Path | str, build: MapBuild) -> dict[str, Path]:
     return paths
 
 
-def read_map(path: Path | str) -> PriorMap:
+def read_map(path: Path | str, frame: str | None = None) -> PriorMap:
     """The map of a map folder or of its map.pcd (``path``): points in float64, with map.json's
     frame and voxel and trajectory_tum.txt's poses when they are beside it. MapError for a folder
-    without map.pcd or an unreadable map.json; the PCD's own errors (PointCloudIOError) and the
-    trajectory's (TrajectoryError) as they are."""
+    without map.pcd, an unreadable map.json, a map whose frame is not ``frame`` (when given: the
+    frame the caller publishes in) or whose points are not in metres (:func:`check_scale`); the
+    PCD's own errors (PointCloudIOError) and the trajectory's (TrajectoryError) as they are."""
     path = Path(path)
     pcd = path / MAP_PCD if path.is_dir() else path
     if not pcd.is_file():
@@ -126,5 +136,28 @@ def read_map(path: Path | str) -> PriorMap:
     metadata = read_format_json(folder / MAP_JSON, FORMAT_NAME, FORMAT_VERSION, MapError) if has_metadata else {}
     cloud = read_cloud(pcd)
     trajectory = read_trajectory(folder / TRAJECTORY_TUM) if (folder / TRAJECTORY_TUM).is_file() else None
-    return PriorMap(cloud.points, str(metadata.get("frame", DEFAULT_MAP_FRAME)), metadata.get("voxel_m"),
-                    trajectory, pcd, metadata)
+    prior_map = PriorMap(cloud.points, str(metadata.get("frame", DEFAULT_MAP_FRAME)), metadata.get("voxel_m"),
+                         trajectory, pcd, metadata)
+    if frame is not None and prior_map.frame != frame:
+        raise MapError(f"{pcd}: the map is in frame {prior_map.frame!r} ({MAP_JSON}), not {frame!r} as expected")
+    check_scale(prior_map)
+    return prior_map
+
+
+def check_scale(prior_map: PriorMap) -> None:
+    """MapError when the median distance between neighbouring map points (of
+    :data:`SPACING_SAMPLE`) says the points are not in metres: outside :data:`SPACING_LIMITS` x
+    map.json's voxel, or above :data:`MAX_SPACING` without a voxel. Maps of under 100 points pass."""
+    points = prior_map.points
+    if len(points) < 100:
+        return
+    sample = points[np.random.default_rng(0).choice(len(points), min(SPACING_SAMPLE, len(points)), replace=False)]
+    spacing = float(np.median(prior_map.tree.query(sample, k=2)[0][:, 1]))
+    voxel = prior_map.voxel
+    if voxel is not None and not SPACING_LIMITS[0] * voxel <= spacing <= SPACING_LIMITS[1] * voxel:
+        raise MapError(f"{prior_map.path}: its points lie a median {spacing:.4g} apart, but {MAP_JSON} says "
+                       f"{voxel:g} m voxels: the points are in another unit (millimetres?) or {MAP_JSON} is "
+                       "not this map's")
+    if voxel is None and spacing > MAX_SPACING:
+        raise MapError(f"{prior_map.path}: its points lie a median {spacing:.4g} apart, over {MAX_SPACING:g} m: "
+                       "the map is not in metres (millimetres?)")

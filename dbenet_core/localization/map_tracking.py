@@ -1,9 +1,9 @@
 """Scan-to-map tracking in a prior map: GICP (:class:`dbenet_core.tracking.Tracker`, its health
 checks and :func:`~dbenet_core.odometry.track.track_scan`'s jump gate and second seeds) against the
-map cropped around the pose, from the constant-velocity prior of
+whole map, prepared once as a GICP target, from the constant-velocity prior of
 :class:`~dbenet_core.odometry.motion.MotionModel`.
 
-Frames: poses T_map_sensor; the crop's points in the map frame; metres, seconds.
+Frames: poses T_map_sensor; the target's points in the map frame; metres, seconds.
 """
 
 from __future__ import annotations
@@ -22,46 +22,30 @@ from dbenet_core.odometry.track import track_scan
 from dbenet_core.pointcloud import random_sample_indices
 from dbenet_core.tracking import Tracker, TrackResult
 
-MIN_CROP_POINTS = 100
-"""Map points a crop needs to be tracked against."""
 OVERLAP_SAMPLE = 2000
 """Scan points (seeded sample) whose distance to the map measures a tracked pose's overlap."""
 
 
-class MapCrop:
-    """The map within ``radius`` m of a centre as a small_gicp target (downsampled to ``voxel`` m,
-    covariances, k-d tree), kept until the pose moves ``refresh`` m from the centre. It stands in
-    for the tracker's keyframe map (:class:`~dbenet_core.tracking.LocalMap`: ``target()``, ``len``)."""
+class MapTarget:
+    """The whole map as one small_gicp target (downsampled to ``voxel`` m, covariances, k-d tree),
+    prepared once: no scan pays a crop of the map around its pose. It stands in for the tracker's
+    keyframe map (:class:`~dbenet_core.tracking.LocalMap`: ``target()``, ``len``)."""
 
-    def __init__(self, prior_map: PriorMap, radius: float, refresh: float, voxel: float, threads: int) -> None:
-        self.prior_map, self.radius, self.refresh, self.voxel, self.threads = prior_map, radius, refresh, voxel, threads
-        self.centre: np.ndarray | None = None
-        self._target: tuple[small_gicp.PointCloud, small_gicp.KdTree] | None = None
-        self._count = 0
-        self.crops = 0
-
-    def move_to(self, position: np.ndarray) -> None:
-        """Crop again around ``position`` [3] (map frame) when it is ``refresh`` m from the centre."""
-        if self.centre is not None and np.linalg.norm(position - self.centre) < self.refresh:
-            return
-        self.centre = np.array(position, dtype=np.float64)
-        points = self.prior_map.points[self.prior_map.near(self.centre, self.radius)]
-        self._count = len(points)
-        self._target = None if self._count < MIN_CROP_POINTS else small_gicp.preprocess_points(
-            points, downsampling_resolution=self.voxel, num_threads=self.threads)
-        self.crops += 1
+    def __init__(self, prior_map: PriorMap, voxel: float, threads: int) -> None:
+        self.prior_map = prior_map
+        self._target = small_gicp.preprocess_points(prior_map.points, downsampling_resolution=voxel,
+                                                    num_threads=threads)
 
     def target(self) -> tuple[small_gicp.PointCloud, small_gicp.KdTree]:
-        assert self._target is not None, "move_to a place with map points first"
         return self._target
 
     def __len__(self) -> int:
-        return self._count if self._target is not None else 0
+        return self._target[0].size()
 
 
 @dataclass
 class MapTrack:
-    """A tracked scan: ``result`` (None when the crop was empty), ``reason`` None when it stands,
+    """A tracked scan: ``result`` (None when no scan point was in range), ``reason`` None when it stands,
     the ``prior`` pose it was tracked from, the stream ``periods`` since the last pose and a
     ``note`` when it needed a second seed."""
 
@@ -75,17 +59,15 @@ class MapTrack:
 class MapTracker:
     """Tracking in the map from the last accepted pose (``odometry``: voxels, ICP, health checks,
     jump gate), never further than ``jump_limits`` (m, deg) from the prior and with ``min_overlap``
-    = (fraction, distance m) of :data:`OVERLAP_SAMPLE` scan points near the map, in a crop of
-    ``radius`` m renewed every ``refresh`` m; :meth:`restart` at a fix, :meth:`track` a scan,
-    :meth:`accept` its pose."""
+    = (fraction, distance m) of :data:`OVERLAP_SAMPLE` scan points near the map; :meth:`restart`
+    at a fix, :meth:`track` a scan, :meth:`accept` its pose; :meth:`align` a scan from a guess."""
 
-    def __init__(self, prior_map: PriorMap, odometry: OdometryConfig, radius: float, refresh: float,
-                 jump_limits: tuple[float, float], min_overlap: tuple[float, float], min_range: float,
-                 max_range: float) -> None:
+    def __init__(self, prior_map: PriorMap, odometry: OdometryConfig, jump_limits: tuple[float, float],
+                 min_overlap: tuple[float, float], min_range: float, max_range: float) -> None:
         self.odometry, self.jump_limits, self.min_overlap = odometry, jump_limits, min_overlap
         self.tracker = Tracker(odometry, min_range, max_range)
-        self.crop = MapCrop(prior_map, radius, refresh, odometry.tracking_voxel / 2.0, odometry.threads)
-        self.tracker.map = self.crop
+        self.map = MapTarget(prior_map, odometry.tracking_voxel / 2.0, odometry.threads)
+        self.tracker.map = self.map
         self.motion = MotionModel(odometry)
         self.pose: np.ndarray | None = None
         self.moving = False  # whether the prior carries a measured motion (the jump limit applies)
@@ -93,7 +75,7 @@ class MapTracker:
     def restart(self, pose: np.ndarray, stamp_s: float | None) -> None:
         """Track from ``pose`` (T_map_sensor) at rest: a fix or an initial pose."""
         self.tracker.reset()
-        self.tracker.map = self.crop
+        self.tracker.map = self.map
         self.motion.reset()
         self.motion.pose_stamp = stamp_s
         self.pose = np.array(pose, dtype=np.float64)
@@ -107,10 +89,6 @@ class MapTracker:
         self.motion.observe(stamp_s)
         prior = self.motion.prior(stamp_s, 0)
         prior_pose = self.pose @ prior.motion
-        self.crop.move_to(prior_pose[:3, 3])
-        if len(self.crop) == 0:
-            return MapTrack(None, f"tracking: fewer than {MIN_CROP_POINTS} map points within "
-                                  f"{self.crop.radius:g} m of the pose", prior_pose)
         prepared = self.tracker.prepare(points, None, prior.motion)
         if len(prepared) == 0:
             return MapTrack(None, "tracking: no scan points within range", prior_pose)
@@ -123,11 +101,26 @@ class MapTracker:
             reason = (f"tracking jump: {translation:.2f} m / {rotation_deg:.1f} deg from the prior > "
                       f"{self.jump_limits[0]:g} m / {self.jump_limits[1]:g} deg")
         if reason is None:
-            sample = prepared[random_sample_indices(len(prepared), OVERLAP_SAMPLE, 0)]
-            overlap = map_overlap(self.crop.prior_map, sample, tracked.result.pose, self.min_overlap[1])
+            overlap = self.overlap(prepared, tracked.result.pose)
             if overlap < self.min_overlap[0]:
                 reason = f"tracking overlap {overlap:.2f} of the scan within {self.min_overlap[1]:g} m of the map < {self.min_overlap[0]}"
         return MapTrack(tracked.result, reason, prior_pose, prior.periods, tracked.note)
+
+    def overlap(self, points: np.ndarray, pose: np.ndarray) -> float:
+        """Fraction of :data:`OVERLAP_SAMPLE` of ``points`` [N, 3] (sensor frame, seeded) within the
+        overlap distance of a map point at ``pose`` (T_map_sensor)."""
+        sample = points[random_sample_indices(len(points), OVERLAP_SAMPLE, 0)]
+        return map_overlap(self.map.prior_map, sample, pose, self.min_overlap[1])
+
+    def align(self, points: np.ndarray, guess: np.ndarray) -> np.ndarray | None:
+        """GICP of ``points`` [N, 3] (sensor frame) onto the map from ``guess`` (T_map_sensor, a
+        poor one: the first pass reaches far), leaving the tracking state alone: the pose, or None
+        when GICP fails its health checks or no point is in range."""
+        prepared = self.tracker.prepare(points, None, np.eye(4))
+        if len(prepared) == 0:
+            return None
+        result = self.tracker.track(prepared, np.asarray(guess, dtype=np.float64), poor_guess=True)
+        return None if result.reason is not None else result.pose
 
     def accept(self, track: MapTrack, stamp_s: float | None, velocity: bool = True) -> None:
         """Take the tracked pose; with ``velocity`` its motion becomes the constant-velocity model."""

@@ -38,6 +38,11 @@ class _Synchronous:
         """Nothing to stop."""
 
 
+def check_runner(asynchronous: bool, name: str) -> ThreadPoolExecutor | _Synchronous:
+    """Where checks run: one worker thread named ``name`` (``asynchronous``), else in line."""
+    return ThreadPoolExecutor(1, thread_name_prefix=name) if asynchronous else _Synchronous()
+
+
 @dataclass
 class _Check:
     """A check in flight: the keyframe checked against, the new keyframe's tracked pose, its map
@@ -69,7 +74,7 @@ class KeyframeChecks:
     def __init__(self, config: RegistrationConfig, tolerance: tuple[float, float], min_information_share: float,
                  asynchronous: bool) -> None:
         self.config, self.tolerance, self.min_information_share = config, tolerance, min_information_share
-        self._runner = ThreadPoolExecutor(1, thread_name_prefix="odometry-check") if asynchronous else _Synchronous()
+        self._runner = check_runner(asynchronous, "odometry-check")
         self._check: _Check | None = None
         self.skipped = 0
 

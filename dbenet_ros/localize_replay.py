@@ -3,6 +3,10 @@ prior map (:class:`dbenet_core.localization.Localizer`), offline and determinist
 
 - ``trajectory_tum.txt``: T_map_sensor of every scan that got an accepted pose (TUM lines
   ``stamp x y z qx qy qz qw``, the cloud's header stamp);
+- ``bag/``: rosbag2 (mcap) with what the node publishes (:mod:`dbenet_ros.localize_outputs`, the
+  same builder): /pose (T_map_base) and /tf (map -> odom; no odometry runs beside a replay, so odom
+  is the base itself) for every accepted pose, /diagnostics for every cloud, and /map_points once
+  (transient local, at the first cloud's stamp);
 - ``metrics.json``: counts (scans, fixes, tracked, searching, lost, refused), the time to the
   first fix (from the first scan's stamp to the fix's, and the wall seconds spent until it), the
   latency p50 / p95 / max of every scan and of the tracked ones, and with ground truth the errors
@@ -30,9 +34,11 @@ from dbenet_core.errors import InputError
 from dbenet_core.geometry import transform_errors
 from dbenet_core.localization import LocalizeConfig, Localizer, describe_submaps, read_map
 from dbenet_core.trajectory import Trajectory, write_tum
+from dbenet_ros.localize_outputs import MAP_POINTS, LocalizeOutputs
+from dbenet_ros.outputs import DIAGNOSTICS, OutputOptions
 from dbenet_ros.replay_inputs import json_safe, open_inputs
 from dbenet_ros.run_figures import latency_figures
-from msg_tools.bags import BagError, MalformedCloud
+from msg_tools.bags import BagError, BagWriter, MalformedCloud
 
 STATES = ("searching", "localised", "lost")
 
@@ -45,14 +51,16 @@ def _spread(values: list[float]) -> dict[str, float]:
 
 def replay_localize(bag: Path | str, out_dir: Path | str, config: RegistrationConfig, map_path: Path | str, *,
                     topic: str | None = None, odometry: OdometryConfig | None = None,
-                    localize: LocalizeConfig = LocalizeConfig(), ground_truth_poses: np.ndarray | None = None,
+                    localize: LocalizeConfig = LocalizeConfig(), output_options: OutputOptions = OutputOptions(),
+                    ground_truth_poses: np.ndarray | None = None,
                     ground_truth_topic: str | None = None, ground_truth_frame: str | None = None,
                     start: int | None = None, end: int | None = None, every: int = 1, overwrite: bool = False,
                     stop: threading.Event | None = None) -> dict[str, Any]:
     """Localise the selected clouds of ``bag`` in the map at ``map_path`` (a map folder or its
-    map.pcd) and write the outputs into ``out_dir``; returns the metrics. A malformed or unusable
-    cloud is refused and counted; the outputs are written however the loop ends (``stop``, a bag
-    unreadable further). MapError, BagError, ReplayError, GroundTruthError on bad input."""
+    map.pcd) and write the outputs into ``out_dir`` (the bag's messages in ``output_options``'
+    frames); returns the metrics. A malformed or unusable cloud is refused (an ERROR diagnostic)
+    and counted; the outputs are written however the loop ends (``stop``, a bag unreadable
+    further). MapError, BagError, ReplayError, GroundTruthError on bad input."""
     bag, out_dir = Path(bag), Path(out_dir)
     prior_map = read_map(map_path)
     described = describe_submaps(prior_map, config)
@@ -64,40 +72,50 @@ def replay_localize(bag: Path | str, out_dir: Path | str, config: RegistrationCo
     first_stamp = first_fix = None
     wall_started, stopped = time.perf_counter(), None
     try:
-        for index, cloud in tqdm(inputs.scans(), total=inputs.total, desc="localize", unit="scan"):
-            if stop is not None and stop.is_set():
-                stopped = f"interrupted before cloud {index}"
-                break
-            counts["scans"] += 1
-            first_stamp = cloud.stamp_ns if first_stamp is None else first_stamp
-            if isinstance(cloud, MalformedCloud):
-                counts["refused"] += 1
-                refused.append(f"cloud {index}: {cloud.error}")
-                continue
-            started = time.perf_counter()
-            try:
-                step = localizer.step(cloud.cloud.xyz, cloud.stamp_ns * 1e-9)
-            except InputError as err:
-                counts["refused"] += 1
-                refused.append(f"cloud {index}: {err}")
-                continue
-            latencies.append(time.perf_counter() - started)
-            if not step.accepted:
-                counts[step.state] += 1
-                continue
-            counts["fixes" if step.estimator == "global" else "tracked"] += 1
-            if step.estimator == "tracking":
-                tracking.append(latencies[-1])
-            if first_fix is None:
-                first_fix = {"after_s": (cloud.stamp_ns - first_stamp) * 1e-9,
-                             "wall_s": time.perf_counter() - wall_started, "scan": counts["scans"]}
-            stamps.append(cloud.stamp_ns)
-            poses.append(step.pose)
-            indices.append(index)
-            estimators.append(step.estimator)
+        with BagWriter(out_dir / "bag", transient_local_topics=(f"/{MAP_POINTS}",)) as writer:
+            outputs = LocalizeOutputs(output_options, writer.typestore)
+            for index, cloud in tqdm(inputs.scans(), total=inputs.total, desc="localize", unit="scan"):
+                if stop is not None and stop.is_set():
+                    stopped = f"interrupted before cloud {index}"
+                    break
+                counts["scans"] += 1
+                if first_stamp is None:
+                    first_stamp = cloud.stamp_ns
+                    writer.write(f"/{MAP_POINTS}", outputs.map_cloud(prior_map.points, first_stamp), first_stamp)
+                started = time.perf_counter()
+                try:
+                    if isinstance(cloud, MalformedCloud):
+                        raise InputError(cloud.error)
+                    step = localizer.step(cloud.cloud.xyz, cloud.stamp_ns * 1e-9)
+                except InputError as err:
+                    counts["refused"] += 1
+                    refused.append(f"cloud {index}: {err}")
+                    writer.write(DIAGNOSTICS, outputs.diagnostics("ERROR", f"input refused: {err}", {}, cloud.stamp_ns),
+                                 cloud.stamp_ns)
+                    continue
+                latencies.append(time.perf_counter() - started)
+                report = outputs.step(step, cloud.stamp_ns, cloud.frame_id)
+                messages = {**report.messages, DIAGNOSTICS: outputs.diagnostics(
+                    report.level, report.text, {**report.values, "latency_ms": 1000.0 * latencies[-1]}, cloud.stamp_ns)}
+                for name, msg in messages.items():
+                    writer.write(name if name.startswith("/") else f"/{name}", msg, cloud.stamp_ns)
+                if not step.accepted:
+                    counts[step.state] += 1
+                    continue
+                counts["fixes" if step.estimator == "global" else "tracked"] += 1
+                if step.estimator == "tracking":
+                    tracking.append(latencies[-1])
+                if first_fix is None:
+                    first_fix = {"after_s": (cloud.stamp_ns - first_stamp) * 1e-9,
+                                 "wall_s": time.perf_counter() - wall_started, "scan": counts["scans"]}
+                stamps.append(cloud.stamp_ns)
+                poses.append(step.pose)
+                indices.append(index)
+                estimators.append(step.estimator)
     except BagError as err:
         stopped = f"the bag could not be read further: {err}"
     finally:
+        localizer.close()
         trajectory, truth, truth_source, truth_note = inputs.truth_for(stamps, poses, indices)
         metrics = {
             "bag": str(bag), "topic": inputs.first.topic, "map": str(prior_map.path), "submaps": len(described.submaps),

@@ -48,7 +48,9 @@ ORIGIN_VARIANCE = 1e-9
 class OutputOptions:
     """Frames and optional outputs. ``base_frame`` empty means the input cloud's frame (the sensor
     is the base); ``base_to_sensor`` is the sensor's pose in ``base_frame`` as (x, y, z, roll,
-    pitch, yaw), metres and radians (:func:`~dbenet_core.geometry.transform_from_xyz_rpy`)."""
+    pitch, yaw), metres and radians (:func:`~dbenet_core.geometry.transform_from_xyz_rpy`).
+    Localize mode: ``map_frame`` names the map, whose latched cloud holds at most
+    ``map_cloud_points`` points."""
 
     odom_frame: str = "odom"
     base_frame: str = ""
@@ -57,6 +59,8 @@ class OutputOptions:
     aligned: bool = False
     tf: bool = True
     max_markers: int = 500
+    map_frame: str = "map"
+    map_cloud_points: int = 500_000
 
     @property
     def T_base_sensor(self) -> np.ndarray:

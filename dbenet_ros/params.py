@@ -7,7 +7,9 @@ from a number written here:
   preset named by parameter ``preset``;
 - ``odometry``: :class:`dbenet_core.config.OdometryConfig`;
 - ``outputs`` (frames, extrinsic, optional outputs): :class:`dbenet_ros.outputs.OutputOptions`;
-- ``node`` (mode, input guard, pairing, QoS): :class:`NodeOptions` below.
+- ``node`` (mode, input guard, pairing, QoS, the localize mode's map and odometry): :class:`NodeOptions` below;
+- ``localize.<field>``: one per field of :class:`dbenet_core.localization.LocalizeConfig`, derived
+  from the dataclass (its defaults; the dataclass checks the values).
 
 :data:`PARAMETERS` says which field each parameter sets, with its description and range.
 Distances are exposed in metres; where the configuration stores a multiple of the voxel size
@@ -30,6 +32,7 @@ from dbenet_core import config as core_config
 from dbenet_core import presets
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError
+from dbenet_core.localization.localize_config import LocalizeConfig
 from dbenet_ros.outputs import OutputOptions
 
 
@@ -39,13 +42,21 @@ class ParameterError(InputError):
 
 @dataclass(frozen=True)
 class NodeOptions:
-    """The node's own settings (not the registration's, the odometry's or the outputs')."""
+    """The node's own settings (not the registration's, the odometry's or the outputs').
+
+    Localize mode: ``map_path`` is a map folder of ``dbenet map`` or its map.pcd; ``odom_topic`` a
+    nav_msgs/Odometry topic of the odometry running beside the node (empty: none, odom is then the
+    base's pose itself), whose message nearest a scan's stamp within ``odom_tolerance`` seconds
+    gives map -> odom."""
 
     mode: str = "sequential"
     max_input_points: int = 1_000_000
     pair_slop: float = 0.05
     qos_reliability: str = "reliable"
     qos_depth: int = 2
+    map_path: str = ""
+    odom_topic: str = ""
+    odom_tolerance: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -57,6 +68,7 @@ class NodeParameters:
     odometry: OdometryConfig
     outputs: OutputOptions
     node: NodeOptions
+    localize: LocalizeConfig = LocalizeConfig()
 
 
 def _identity(value: Any, voxel_size: float) -> Any:
@@ -117,6 +129,16 @@ class ParameterSpec:
 
 INF = math.inf
 Spec = ParameterSpec
+# LocalizeConfig fields that say how the code runs, not what it does: no parameter (the node runs the
+# periodic check on a worker, replay in line and deterministic, as for the odometry's checks)
+LOCALIZE_RUN_CHOICES = ("check_asynchronous",)
+
+
+def _numeric_range(default: Any) -> tuple[float, float] | None:
+    """The widest range of a dataclass field that checks its own values: counts, non-negative numbers."""
+    if isinstance(default, bool) or not isinstance(default, (int, float)):
+        return None
+    return (0, 100_000_000) if isinstance(default, int) else (0.0, INF)
 
 PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     # registration (RegistrationConfig sections)
@@ -208,9 +230,18 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     Spec("publish_markers", "Publish the correspondences as a MarkerArray", "outputs", "markers"),
     Spec("publish_aligned", "Publish the source cloud transformed into the target frame", "outputs", "aligned"),
     Spec("max_markers", "Most correspondence lines per MarkerArray", "outputs", "max_markers", (0, 100_000)),
+    Spec("map_frame", "Localize mode: frame of the map, the pose and map -> odom", "outputs", "map_frame"),
+    Spec("map_cloud_points", "Localize mode: most points of the latched map cloud for RViz (thinned evenly)",
+         "outputs", "map_cloud_points", (1, 100_000_000)),
     # the node (NodeOptions)
-    Spec("mode", "sequential: odometry from 'points'; pair: register 'source_points' to 'target_points'",
-         "node", "mode", choices=("sequential", "pair")),
+    Spec("mode", "sequential: odometry from 'points'; pair: register 'source_points' to 'target_points'; "
+         "localize: localise 'points' in the prior map at map_path", "node", "mode",
+         choices=("sequential", "pair", "localize")),
+    Spec("map_path", "Localize mode: a map folder written by 'dbenet map', or its map.pcd", "node", "map_path"),
+    Spec("odom_topic", "Localize mode: nav_msgs/Odometry of the odometry running beside the node, for map -> odom "
+         "(empty: none, odom is the base itself)", "node", "odom_topic"),
+    Spec("odom_tolerance", "Localize mode: largest stamp difference between a scan and the odometry message "
+         "used for its map -> odom (seconds)", "node", "odom_tolerance", (0.0, 3600.0)),
     Spec("max_input_points", "Messages with more points than this are refused (guards memory and latency)",
          "node", "max_input_points", (1, 100_000_000)),
     Spec("pair_slop", "Pair mode: largest stamp difference of a source/target pair (seconds)", "node", "pair_slop",
@@ -218,6 +249,10 @@ PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     Spec("qos_reliability", "Input QoS: reliable, best_effort, or auto (follow the publishers)", "node",
          "qos_reliability", choices=("reliable", "best_effort", "auto")),
     Spec("qos_depth", "Input QoS history depth (keep last)", "node", "qos_depth", (1, 5)),
+    # localize mode (LocalizeConfig): one parameter per field, its default and validation the dataclass's
+    *(Spec(f"localize.{item.name}", f"Localize mode: LocalizeConfig.{item.name} (docs/LOCALIZATION.md)",
+           "localize", item.name, _numeric_range(getattr(LocalizeConfig(), item.name)))
+      for item in dataclasses.fields(LocalizeConfig) if item.name not in LOCALIZE_RUN_CHOICES),
 )}
 
 PRESET_PARAMETER = ParameterSpec("preset", "Registration preset giving every registration default", "", "",
@@ -233,7 +268,8 @@ def default_sections(preset: str, voxel_size: float | None = None) -> dict[str, 
     if voxel_size is not None:
         config = presets.with_voxel_size(config, voxel_size)
     sections = {name: getattr(config, name) for name in REGISTRATION_SECTIONS}
-    return {**sections, "odometry": OdometryConfig(), "outputs": OutputOptions(), "node": NodeOptions()}
+    return {**sections, "odometry": OdometryConfig(), "outputs": OutputOptions(), "node": NodeOptions(),
+            "localize": LocalizeConfig()}
 
 
 def _values_of(sections: Mapping[str, Any]) -> dict[str, Any]:
@@ -253,7 +289,7 @@ def parameter_values(parameters: NodeParameters) -> dict[str, Any]:
     registration = parameters.registration
     sections = {name: getattr(registration, name) for name in REGISTRATION_SECTIONS}
     return _values_of({**sections, "odometry": parameters.odometry, "outputs": parameters.outputs,
-                       "node": parameters.node})
+                       "node": parameters.node, "localize": parameters.localize})
 
 
 def _type_name(value: Any) -> str:
@@ -333,39 +369,4 @@ def node_parameters(preset: str, values: Mapping[str, Any]) -> NodeParameters:
         raise ParameterError(f"parameter 'base_to_sensor' is {list(outputs.base_to_sensor)} but 'base_frame' is "
                              "empty: name the base frame the extrinsic leads to (e.g. base_link)")
     registration = RegistrationConfig(**{name: sections[name] for name in REGISTRATION_SECTIONS})
-    return NodeParameters(preset, registration, sections["odometry"], outputs, sections["node"])
-
-
-def declare_parameters(node: Any) -> NodeParameters:
-    """Declare every parameter on an rclpy ``node`` (with its description, range or choices) and
-    return their values.
-
-    ``preset`` is declared first and ``voxel_size`` second, so that the defaults of the other
-    parameters come from that preset at that voxel size.
-    """
-    preset = check_value(PRESET_PARAMETER, _declare(node, PRESET_PARAMETER, DEFAULT_PRESET))
-    voxel_spec = PARAMETERS["voxel_size"]
-    voxel_default = parameter_defaults(preset)["voxel_size"]
-    voxel_size = check_value(voxel_spec, _declare(node, voxel_spec, voxel_default), voxel_default)
-    defaults = parameter_defaults(preset, voxel_size)
-    values = {name: _declare(node, spec, defaults[name]) for name, spec in PARAMETERS.items() if name != "voxel_size"}
-    return node_parameters(preset, {**values, "voxel_size": voxel_size})
-
-
-def _declare(node: Any, spec: ParameterSpec, default: Any) -> Any:
-    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-
-    descriptor = ParameterDescriptor(description=spec.description, read_only=True)
-    if spec.choices:
-        descriptor.additional_constraints = "one of: " + ", ".join(spec.choices)
-    if spec.length is not None:
-        descriptor.additional_constraints = f"{spec.length} numbers"
-    if spec.range is not None and isinstance(default, int) and not isinstance(default, bool):
-        descriptor.integer_range = [IntegerRange(from_value=int(spec.range[0]), to_value=int(spec.range[1]), step=0)]
-    elif spec.range is not None:
-        default = float(default)
-        descriptor.floating_point_range = [
-            FloatingPointRange(from_value=float(spec.range[0]), to_value=float(spec.range[1]), step=0.0)
-        ]
-    value = node.declare_parameter(spec.name, default, descriptor).value
-    return list(value) if spec.length is not None else value
+    return NodeParameters(preset, registration, sections["odometry"], outputs, sections["node"], sections["localize"])

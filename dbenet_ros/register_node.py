@@ -12,6 +12,9 @@ Modes (parameter ``mode``):
   ``pair_slop`` and publishes ``pose`` (T_target_source in the target frame, source stamp; there is
   no prior, so the jump gates do not apply),
   ``correspondences``, optional ``aligned_points`` and ``/diagnostics``.
+- ``localize``: subscribes ``points`` (and ``/initialpose``, optionally ``odom_topic``), localises
+  each scan in the prior map at ``map_path`` (:mod:`dbenet_ros.localize_node`) and publishes
+  ``pose`` (T_map_base), ``map`` -> ``odom`` on ``/tf``, the latched ``map_points`` and ``/diagnostics``.
 
 Callbacks only store the newest message in a latest-wins slot; a worker thread registers it, so
 no backlog builds up and overwritten messages are counted as dropped. Torch's thread count is set
@@ -46,6 +49,8 @@ from dbenet_core.features import warm_up
 from dbenet_core.odometry import Odometry
 from dbenet_core.registration import register
 from dbenet_ros.inputs import InputSubscription, LatestSlot, Scan
+from dbenet_ros.localize_node import LocalizeMode
+from dbenet_ros.localize_outputs import LocalizeOutputs
 from dbenet_ros.outputs import (
     ALIGNED_POINTS,
     CORRESPONDENCES,
@@ -56,7 +61,7 @@ from dbenet_ros.outputs import (
     OutputBuilder,
     result_values,
 )
-from dbenet_ros.params import declare_parameters
+from dbenet_ros.node_parameters import declare_parameters
 from dbenet_ros.qos import use_large_data_profile
 from dbenet_ros.sequential import SequentialStep
 from msg_tools.messages import rclpy_message_class
@@ -117,9 +122,12 @@ class RegisterNode(Node):
             topics[CORRESPONDENCES] = "visualization_msgs/msg/MarkerArray"
         if options.aligned:
             topics[ALIGNED_POINTS] = "sensor_msgs/msg/PointCloud2"
-        if self.settings.mode == "sequential":
+        mode = self.settings.mode
+        if mode == "sequential":
             topics[ODOMETRY] = "nav_msgs/msg/Odometry"
-        publish_tf = options.tf and self.settings.mode == "sequential"
+        if mode == "localize":
+            topics = {POSE: topics[POSE], DIAGNOSTICS: topics[DIAGNOSTICS]}
+        publish_tf = options.tf and mode in ("sequential", "localize")
         if publish_tf:
             try:
                 rclpy_message_class("tf2_msgs/msg/TFMessage")
@@ -128,13 +136,14 @@ class RegisterNode(Node):
                 publish_tf = False
                 self.get_logger().warning(
                     "publish_tf is true but tf2_msgs is not importable (not on PyPI); /tf is not published, "
-                    "the odometry topic carries the same transform"
+                    "the odometry (localize: the pose) topic carries the same transform"
                 )
         self._output_publishers = {
             topic: self.create_publisher(rclpy_message_class(msgtype), topic, TF_DEPTH if topic == TF else OUTPUT_DEPTH)
             for topic, msgtype in topics.items()
         }
-        self._outputs = OutputBuilder(dataclasses.replace(options, tf=publish_tf))
+        builder = LocalizeOutputs if mode == "localize" else OutputBuilder
+        self._outputs = builder(dataclasses.replace(options, tf=publish_tf))
 
     def _publish(self, messages: dict[str, Any]) -> None:
         for topic, msg in messages.items():
@@ -149,6 +158,9 @@ class RegisterNode(Node):
         if settings.mode == "sequential":
             self._sequential = SequentialStep(Odometry(self.config, self.parameters.odometry, asynchronous=True),
                                               self._outputs)
+            return [subscribe("points", self._offer_scan)]
+        if settings.mode == "localize":
+            self._localize = LocalizeMode(self, self.parameters, self._outputs, self._publish)
             return [subscribe("points", self._offer_scan)]
         self._pairer = ApproxTimePairer(settings.pair_slop)
         return [
@@ -180,6 +192,13 @@ class RegisterNode(Node):
             self._worker.join(timeout=SHUTDOWN_LOG_PERIOD_S)
         if self.settings.mode == "sequential":
             self._sequential.close()
+        if self.settings.mode == "localize":
+            self._localize.close()
+
+    @property
+    def fatal_error(self) -> str | None:
+        """Why the node cannot work (the localize mode's map could not be described), or None."""
+        return self._localize.failure if self.settings.mode == "localize" else None
 
     def destroy_node(self) -> None:
         """:meth:`stop`, then destroy the node: never while the worker may still publish."""
@@ -187,6 +206,8 @@ class RegisterNode(Node):
         super().destroy_node()
 
     def _run(self) -> None:
+        if self.settings.mode == "localize" and not self._localize.load():
+            return
         while (job := self._slot.take()) is not None:
             scan, target = job
             self._processed += 1
@@ -233,7 +254,10 @@ class RegisterNode(Node):
     def _process_scan(self, scan: Scan) -> None:
         self._warn_on_frame_mismatch(scan.frame_id)
         points = self._points_of(scan)
-        report = self._sequential.process(points, scan.stamp_ns, scan.frame_id, scan.times)
+        if self.settings.mode == "localize":
+            report = self._localize.process(points, scan.stamp_ns, scan.frame_id)
+        else:
+            report = self._sequential.process(points, scan.stamp_ns, scan.frame_id, scan.times)
         self._publish(report.messages)
         self._report(scan, report.level, report.text, report.values)
 
@@ -299,18 +323,20 @@ def main(args: list[str] | None = None) -> int:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        while not stop.is_set():
+        while not stop.is_set() and node.fatal_error is None:
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
     except ExternalShutdownException:
         pass
     finally:
         executor.remove_node(node)
         node.destroy_node()
+        if node.fatal_error is not None:
+            logger.fatal(f"cannot start: {node.fatal_error} (see docs/ROS.md)")
         logger.info("stopped")
         rclpy.try_shutdown()
         for number, handler in handlers.items():
             signal.signal(number, handler)
-    return 0
+    return 2 if node.fatal_error is not None else 0
 
 
 if __name__ == "__main__":

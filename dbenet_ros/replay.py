@@ -275,7 +275,8 @@ def _localize(options: argparse.Namespace, parameters: NodeParameters, truth: np
     if options.map is None:
         raise ReplayError("--mode localize needs --map (a map folder of 'dbenet map', or its map.pcd)")
     metrics = replay_localize(options.bag, options.out, parameters.registration, options.map, topic=options.topic,
-                              odometry=parameters.odometry, ground_truth_poses=truth,
+                              odometry=parameters.odometry, localize=parameters.localize,
+                              output_options=output_options(parameters), ground_truth_poses=truth,
                               ground_truth_topic=options.gt_topic, ground_truth_frame=options.gt_frame,
                               start=options.start, end=options.end, every=options.every,
                               overwrite=options.overwrite, stop=stop)

@@ -5,6 +5,7 @@ FASTDDS_DEFAULT_PROFILES_FILE is set (dbenet_ros.qos.use_large_data_profile).
 
     ros2 launch dbenet_ros register.launch.py points:=/kitti/velo/pointcloud
     ros2 launch dbenet_ros register.launch.py mode:=pair params_file:=/path/to/params.yaml
+    ros2 launch dbenet_ros register.launch.py mode:=localize map_path:=/path/to/map_folder
 
 The params file's jump gates (max_translation, max_rotation_deg) bound the deviation from the
 sequential mode's motion prior; in pair mode there is no prior and they do not apply.
@@ -24,7 +25,8 @@ def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
         DeclareLaunchArgument("params_file", default_value=str(share / "config" / "register_node.yaml"),
                               description="ROS 2 parameters file of dbenet_register"),
-        DeclareLaunchArgument("mode", default_value="sequential", description="sequential or pair"),
+        DeclareLaunchArgument("mode", default_value="sequential", description="sequential, pair or localize"),
+        DeclareLaunchArgument("map_path", default_value="", description="localize mode: a map folder of 'dbenet map'"),
         DeclareLaunchArgument("points", default_value="points", description="input cloud topic (sequential mode)"),
         DeclareLaunchArgument("source_points", default_value="source_points", description="pair mode source topic"),
         DeclareLaunchArgument("target_points", default_value="target_points", description="pair mode target topic"),
@@ -36,7 +38,8 @@ def generate_launch_description() -> LaunchDescription:
             output="screen",
             parameters=[
                 LaunchConfiguration("params_file"),
-                {"mode": LaunchConfiguration("mode"), "use_sim_time": LaunchConfiguration("use_sim_time")},
+                {"mode": LaunchConfiguration("mode"), "map_path": LaunchConfiguration("map_path"),
+                 "use_sim_time": LaunchConfiguration("use_sim_time")},
             ],
             remappings=[
                 ("points", LaunchConfiguration("points")),

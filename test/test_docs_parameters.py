@@ -14,7 +14,7 @@ from dbenet_ros.params import DEFAULT_PRESET, PARAMETERS, PRESET_PARAMETER, para
 ROS_MD = Path(__file__).resolve().parents[1] / "docs" / "ROS.md"
 # Node parameters that are not PARAMETERS' fields: the preset itself, and ROS's own.
 OTHER_PARAMETERS = {PRESET_PARAMETER.name: DEFAULT_PRESET, "use_sim_time": False}
-ROW = re.compile(r"^\| `(\w+)` \|(.*)\|\s*$")
+ROW = re.compile(r"^\| `([\w.]+)` \|(.*)\|\s*$")
 
 
 def parameter_rows() -> list[tuple[str, dict[str, str]]]:

@@ -52,8 +52,11 @@ class OdomBuffer:
         self._entries: deque[tuple[int, np.ndarray, str]] = deque(maxlen=size)
 
     def add(self, stamp_ns: int, T_odom_base: np.ndarray, frame: str) -> None:
-        """Keep one odometry pose (messages arrive in stamp order; an older one is inserted in place)."""
+        """Keep one odometry pose in stamp order (one older than the newest is inserted in place),
+        forgetting the oldest when ``size`` are kept."""
         with self._lock:
+            if len(self._entries) == self._entries.maxlen:
+                self._entries.popleft()
             stamps = [entry[0] for entry in self._entries]
             self._entries.insert(bisect.bisect(stamps, stamp_ns), (stamp_ns, T_odom_base, frame))
 

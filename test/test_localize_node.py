@@ -31,6 +31,7 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_from_xyz_rpy  # noqa: E402
 from dbenet_core.localization import LocalizeStep  # noqa: E402
+from dbenet_ros.localize_node import OdomBuffer  # noqa: E402
 from dbenet_ros.localize_outputs import LocalizeOutputs, OdomPose  # noqa: E402
 from dbenet_ros.outputs import POSE, TF, OutputOptions  # noqa: E402
 from dbenet_ros.recorder import BackgroundSpinner, TopicRecorder, wait_until  # noqa: E402
@@ -172,8 +173,8 @@ def node_with_latched_map(context) -> tuple[rclpy.node.Node, list]:
 
 @pytest.mark.ros  # rclpy over DDS
 def test_initialpose_is_the_prior_and_map_to_odom_follows_the_odometry(context, street) -> None:
-    """With a base frame and an extrinsic: an /initialpose in another frame is refused; one in the
-    map (the base's pose, 0.5 m off) is tracked from, the pose published is the base's. With an
+    """With a base frame and an extrinsic: an /initialpose in another frame, or with a zero
+    quaternion, is refused; one in the map (the base's pose, 0.5 m off) is tracked from, the pose published is the base's. With an
     odometry beside the node: map -> odom from the message at the scan's stamp; a scan with no
     odometry message within odom_tolerance keeps its pose but gets no map -> odom, and a WARN."""
     drive = street[0]
@@ -187,8 +188,11 @@ def test_initialpose_is_the_prior_and_map_to_odom_follows_the_odometry(context, 
                  odom_tolerance=0.05) as (node, probe):
         assert wait_until(lambda: probe.initial_pose.get_subscription_count() > 0, 10.0)
         probe.initial_pose.publish(pose_with_covariance_stamped(guess, np.eye(6), stamp_ns=stamps[0], frame_id="odom"))
+        zero_rotation = PoseWithCovarianceStamped()
+        zero_rotation.header.frame_id, zero_rotation.pose.pose.orientation.w = "map", 0.0
+        probe.initial_pose.publish(zero_rotation)
         time.sleep(1.0)
-        assert node._localize._initial_pose is None, "an /initialpose in another frame than map is refused"
+        assert node._localize._initial_pose is None, "an /initialpose in another frame, or not a pose, is refused"
         probe.initial_pose.publish(pose_with_covariance_stamped(guess, np.eye(6), stamp_ns=stamps[0], frame_id="map"))
         assert wait_until(lambda: node._localize._initial_pose is not None, 10.0)
         probe.odometry.publish(odometry(T_odom_base, np.eye(6) * 1e-4, stamp_ns=stamps[0], frame_id="odom",
@@ -255,6 +259,17 @@ def test_until_the_submaps_are_described_the_diagnostics_say_loading_map(context
         loading = [msg.status[0] for msg in probe.messages("/diagnostics")]
     assert loading and all(values_of(status)["state"] == "loading map" for status in loading)
     assert loading[0].message.startswith("loading map: describing the submaps of") and (folder / "submaps.npz").is_file()
+
+
+def test_the_odometry_buffer_keeps_the_newest_in_stamp_order_and_looks_up_within_the_tolerance() -> None:
+    buffer = OdomBuffer(tolerance_s=0.05, size=3)
+    for stamp_s in (1.0, 2.0, 1.5, 3.0, 4.0):  # one out of order; the two oldest forgotten
+        buffer.add(round(stamp_s * 1e9), make_transform(np.eye(3), [stamp_s, 0.0, 0.0]), "odom")
+    assert [entry[0] for entry in buffer._entries] == [2 * 10**9, 3 * 10**9, 4 * 10**9]
+    assert buffer.at(round(3.04e9), "odom").pose[0, 3] == 3.0
+    far = buffer.at(round(3.5e9), "odom")
+    assert far.pose is None and far.frame == "odom" and "0.500 s" in far.note
+    assert OdomBuffer(0.05).at(0, "odom").note == "no odometry message received yet"
 
 
 @pytest.mark.parametrize("damage", ["missing", "truncated", "no map_path", "no submap near the trajectory"])

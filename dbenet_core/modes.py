@@ -14,6 +14,7 @@ Frames: every transform is ``T_target_source`` of the centred keypoint clouds, m
 from __future__ import annotations
 
 import numpy as np
+from scipy import fft
 from scipy.ndimage import maximum_filter
 from scipy.spatial import cKDTree
 
@@ -38,29 +39,42 @@ def alias_poses(fit: Fit, source_points: np.ndarray, target_points: np.ndarray, 
     :data:`~dbenet_core.ransac.SECOND_MODE_SEPARATION` RANSAC distances from the estimate. The
     overlap of a shift is the number of occupied cells (:data:`ALIAS_CELL_FACTOR` x the RANSAC
     distance) of the moved ``[N, 3]`` source that land on occupied target cells, for every shift
-    at once by FFT cross-correlation of the two occupancy grids: a corridor or a row of pillars
-    shows a peak at each alias, whatever direction it repeats in."""
+    at once (:func:`shift_overlaps`): a corridor or a row of pillars shows a peak at each alias,
+    whatever direction it repeats in. Of equal neighbouring counts (a plateau), the shift first in
+    x-major order is the peak."""
     cell = ALIAS_CELL_FACTOR * config.ransac_distance
     moved = transform_points(source_points, fit.transformation)
     low = np.minimum(moved.min(axis=0), target_points.min(axis=0))
-    source_cells = np.unique(np.floor((moved - low) / cell).astype(np.int64), axis=0)
-    target_cells = np.unique(np.floor((target_points - low) / cell).astype(np.int64), axis=0)
-    size = np.maximum(source_cells.max(axis=0), target_cells.max(axis=0)) + 1
-    padded = (2 * size[0], 2 * size[1])  # linear, not circular, correlation in x and y
-    grids = []
-    for cells in (source_cells, target_cells):
-        grid = np.zeros((*padded, size[2]), dtype=np.float32)
-        grid[cells[:, 0], cells[:, 1], cells[:, 2]] = 1.0
-        grids.append(np.fft.rfft2(grid, axes=(0, 1)))
-    overlap = np.fft.irfft2(grids[1] * np.conj(grids[0]), s=padded, axes=(0, 1)).sum(axis=2)
-    overlap = np.fft.fftshift(overlap)  # shift (0, 0) at the centre
-    centre = np.array(padded) // 2
-    local_max = overlap >= maximum_filter(overlap, size=3, mode="constant")
-    shifts = (np.indices(padded).reshape(2, -1).T - centre) * cell
+    overlap, shifts = shift_overlaps(np.floor((moved - low) / cell).astype(np.int64),
+                                     np.floor((target_points - low) / cell).astype(np.int64))
+    order = np.arange(overlap.size, dtype=np.float64).reshape(overlap.shape)
+    ranked = overlap - order / (2.0 * overlap.size)  # a plateau's first cell is its only maximum
+    local_max = ranked >= maximum_filter(ranked, size=3, mode="constant", cval=-1.0)
+    shifts = shifts * cell
     far = np.linalg.norm(shifts, axis=1) > SECOND_MODE_SEPARATION * config.ransac_distance
     candidates = np.flatnonzero(local_max.ravel() & far & (overlap.ravel() > 0.5))
     strongest = candidates[np.argsort(-overlap.ravel()[candidates], kind="stable")][:ALIAS_PEAKS]
     return [make_transform(np.eye(3), [*shifts[index], 0.0]) @ fit.transformation for index in strongest]
+
+
+def shift_overlaps(source_cells: np.ndarray, target_cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The number of ``[S, 3]`` occupied source cells (non-negative integer indices, repeats allowed) that a shift
+    by whole cells in x and y lays on ``[T, 3]`` occupied target cells, for every shift at once:
+    ``[X, Y]`` float64 integer counts and the ``[X * Y, 2]`` shifts (cells) of its flattened rows,
+    x-major. By FFT cross-correlation of the two occupancy grids, one 2-d transform per z layer,
+    the layers summed before the one inverse transform, zero-padded to at least twice the extent
+    (linear, not circular, correlation) at a fast FFT length."""
+    size = np.maximum(source_cells.max(axis=0), target_cells.max(axis=0)) + 1
+    padded = tuple(fft.next_fast_len(int(2 * extent), real=True) for extent in size[:2])
+    spectra = []
+    for cells in (source_cells, target_cells):
+        grid = np.zeros((size[2], *padded), dtype=np.float32)
+        grid[cells[:, 2], cells[:, 0], cells[:, 1]] = 1.0
+        spectra.append(fft.rfft2(grid))
+    overlap = np.rint(fft.irfft2((spectra[1] * np.conj(spectra[0])).sum(axis=0), s=padded)).astype(np.float64)
+    overlap = np.fft.fftshift(overlap)  # shift (0, 0) at the centre
+    shifts = np.indices(padded).reshape(2, -1).T - np.array(padded) // 2
+    return overlap, shifts
 
 
 def strongest_mode(fit: Fit, source_points: np.ndarray, target_points: np.ndarray, source_matched: np.ndarray,

@@ -16,7 +16,7 @@ import pytest
 from dbenet_core.config import RefineConfig
 from dbenet_core.estimation import fit_pose
 from dbenet_core.geometry import invert_transform, make_transform, transform_errors, transform_points
-from dbenet_core.modes import alias_poses, strongest_mode
+from dbenet_core.modes import alias_poses, shift_overlaps, strongest_mode
 from dbenet_core.presets import with_voxel_size
 from dbenet_core.ransac import ransac
 
@@ -113,3 +113,31 @@ def test_a_corridor_without_a_stretch_of_its_own_is_ambiguous():
     fit = fit_pose(source, target, source_matched, target_matched, [estimate.transformation], config)
     _, ambiguity = strongest_mode(fit, source, target, source_matched, target_matched, estimate, config)
     assert ambiguity > 0.95
+
+
+def test_shift_overlaps_are_the_counts_of_every_shift():
+    """The FFT's counts are exact: each shift's count of source cells on target cells, as counted
+    one shift at a time (repeated cells count once)."""
+    rng = np.random.default_rng(3)
+    source, target = rng.integers(0, [7, 5, 3], (40, 3)), rng.integers(0, [6, 8, 3], (50, 3))
+    overlap, shifts = shift_overlaps(np.concatenate([source, source[:5]]), target)
+    occupied = {tuple(cell) for cell in target}
+    source_cells = {tuple(cell) for cell in source}
+    counted = {(dx, dy): sum((x + dx, y + dy, z) in occupied for x, y, z in source_cells)
+               for dx in range(-8, 9) for dy in range(-8, 9)}
+    by_shift = dict(zip(map(tuple, shifts), overlap.ravel()))
+    assert all(by_shift.get(shift, 0.0) == count for shift, count in counted.items())
+    assert set(by_shift.values()) <= set(counted.values()) | {0.0}
+
+
+def test_a_plateau_of_equal_overlaps_is_one_alias():
+    """Two shifts one cell apart that lay the source equally well (a wall of twice the source's
+    length) are one peak, the first in x-major order, not two alternatives."""
+    config = with_voxel_size(fpfh_config(), 0.5)
+    cell = 2.0 * config.ransac_distance
+    wall = np.column_stack([np.arange(0, 4) * cell, np.zeros(4), np.zeros(4)]) + cell / 2
+    target = np.concatenate([wall, wall + [20 * cell, 0, 0], wall + [21 * cell, 0, 0]])
+    fit = fit_pose(wall, target, wall, wall, [np.eye(4)], config)
+    poses = alias_poses(fit, wall, target, config)
+    shifts = [round(pose[0, 3] / cell) for pose in poses]
+    assert shifts[0] == 20 and 21 not in shifts

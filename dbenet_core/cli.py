@@ -3,7 +3,8 @@
 Thin: parse, call the library, print. Exit codes of ``register``: 0 accepted, 1 rejected (the
 reason is printed), 2 unusable input (one-line reason on stderr). ``train`` and ``synth`` live in
 ``dbenet_core.training.cli`` / ``dbenet_core.synthetic.cli`` and are imported only when chosen, so a
-missing training stack never breaks ``dbenet register``.
+missing training stack never breaks ``dbenet register``; ``eval real`` (the yardstick) is imported
+only when chosen too.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import numpy as np
 
 from dbenet_core.config import ConfigError, DescriptorName, RegistrationConfig
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
-from dbenet_core.evaluation import cli as evaluation_cli
 from dbenet_core.evaluation.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 from dbenet_core.localization import DEFAULT_MAP_VOXEL
 from dbenet_core.presets import PRESETS, PresetChoice, choose_preset, preset, with_voxel_size
@@ -37,6 +37,9 @@ LAZY_SUBCOMMANDS = {
     "train-head": ("dbenet_core.training.train_head", "train a model's learned FPFH head (rotation-invariant part)"),
     "adapt": ("dbenet_core.training.adapt", "fine-tune the descriptor on a robot's own unlabelled bag"),
 }
+EVAL_REAL = ("dbenet_core.evaluation.cli", "the real-data yardstick: dbenet next to FPFH on real pairs at random poses")
+"""``eval real``'s module and help: imported only when chosen, so that ``register`` and ``--help``
+do not import the yardstick (docs/benchmarks/profile.md measures the start-up)."""
 EXIT_ACCEPTED = 0
 MAX_VOXELS_PER_AXIS = 2**20  # a finer grid than this is no registration setting, only a slow failure
 
@@ -46,6 +49,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in LAZY_SUBCOMMANDS:
         return _run_lazy_subcommand(argv[0], argv[1:])
+    if argv[:2] == ["eval", "real"]:
+        return _eval_real(argv[2:])
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -112,9 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pipeline_arguments(pairs, default_preset="auto")
     _add_report_arguments(pairs, _eval_pairs)
 
-    real = evaluation.add_parser("real", help="the real-data yardstick: dbenet next to FPFH on real pairs at random poses")
-    evaluation_cli.add_arguments(real)
-    real.set_defaults(handler=_eval_real)
+    evaluation.add_parser("real", help=f"{EVAL_REAL[1]} (see 'dbenet eval real --help')", add_help=False)
 
     mapping = commands.add_parser("map", help="build a prior map from a bag: map.pcd, trajectory_tum.txt, map.png "
                                   "(docs/LOCALIZATION.md)")
@@ -325,8 +328,19 @@ def _eval_kitti(args: argparse.Namespace) -> int:
     return _print_report(report, args)
 
 
-def _eval_real(args: argparse.Namespace) -> int:
-    evaluation_cli.run(args)
+def _eval_real(argv: list[str]) -> int:
+    module_name, description = EVAL_REAL
+    evaluation_cli = import_module(module_name)
+    parser = argparse.ArgumentParser(prog="dbenet eval real", description=description)
+    evaluation_cli.add_arguments(parser)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_request:
+        return int(exit_request.code or 0)
+    try:
+        evaluation_cli.run(args)
+    except InputError as error:
+        return report_input_error("dbenet", error)
     return EXIT_ACCEPTED
 
 

@@ -145,6 +145,25 @@ def test_help_lists_every_subcommand(capsys):
     assert all(command in usage for command in ("register", "eval", "train", "synth"))
 
 
+def test_the_yardstick_is_imported_only_when_eval_real_is_chosen():
+    """`register` and `--help` do not pay for `eval real`'s yardstick (about 0.1 s of imports
+    besides what `register` needs): the parser is built without it."""
+    check = ("import sys; from dbenet_core.cli import build_parser; build_parser(); "
+             "print([m for m in sys.modules if m.startswith(('dbenet_core.evaluation.yardstick', 'dbenet_core.evaluation.cli'))])")
+    completed = subprocess.run([sys.executable, "-c", check], cwd=REPOSITORY, capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0 and completed.stdout.strip() == "[]", completed.stdout + completed.stderr
+
+
+def test_eval_real_parses_its_options_when_chosen(capsys):
+    """`eval real` is listed by `eval --help` and gets its own options (imported when chosen)."""
+    assert main(["eval", "--help"]) == 0
+    assert "real" in capsys.readouterr().out
+    assert main(["eval", "real", "--help"]) == 0
+    usage = capsys.readouterr().out
+    assert usage.startswith("usage: dbenet eval real") and "--poses" in usage and "--groups" in usage
+    assert main(["eval", "real", "--poses", "-1"]) == 2
+
+
 @pytest.mark.parametrize("command", [["register", "a.ply", "b.ply"], ["eval", "3dmatch", "--root", "r"],
                                      ["eval", "kitti", "--root", "r"], ["eval", "pairs", "list.txt"]])
 def test_options_left_out_keep_the_presets_values(command):

@@ -30,6 +30,7 @@ from typing import Any, get_args
 
 from dbenet_core import config as core_config
 from dbenet_core import presets
+from dbenet_core.checkpoints import CheckpointError
 from dbenet_core.config import OdometryConfig, RegistrationConfig
 from dbenet_core.errors import InputError
 from dbenet_core.localization.localize_config import LocalizeConfig
@@ -143,8 +144,10 @@ def _numeric_range(default: Any) -> tuple[float, float] | None:
 PARAMETERS: dict[str, ParameterSpec] = {spec.name: spec for spec in (
     # registration (RegistrationConfig sections)
     Spec("voxel_size", "Voxel size in metres (descriptor scale, subsampling)", "voxel", "voxel_size", (1e-4, 100.0)),
-    Spec("model", "Descriptor model: a shipped name (indoor, outdoor) or a checkpoint path (dbenet only)",
-         "descriptor", "model"),
+    Spec("model", "Descriptor model: a shipped name (indoor, outdoor) or a checkpoint path (dbenet only); "
+         "the voxel size defaults to the one it was trained at", "descriptor", "model"),
+    Spec("rescale", "Let the dbenet descriptor run at a voxel_size other than its model's (the cloud is scaled "
+         "by model voxel / voxel_size); false refuses the mismatch", "descriptor", "rescale"),
     Spec("descriptor", "Descriptor: dbenet (learned) or fpfh (hand-crafted)", "descriptor", "name",
          choices=get_args(core_config.DescriptorName)),
     Spec("device", "Torch device of the descriptor network: cpu or cuda[:N]", "descriptor", "device",
@@ -261,11 +264,17 @@ DEFAULT_PRESET = "outdoor"
 REGISTRATION_SECTIONS = tuple(field.name for field in dataclasses.fields(RegistrationConfig))
 
 
-def default_sections(preset: str, voxel_size: float | None = None) -> dict[str, Any]:
-    """The default dataclass of every section: the preset's registration sections (at
-    ``voxel_size`` metres when given), ``odometry``, ``outputs`` and ``node``."""
+def default_sections(preset: str, voxel_size: float | None = None, model: str | None = None) -> dict[str, Any]:
+    """The default dataclass of every section: the preset's registration sections (with ``model``
+    and at its voxel when given, at ``voxel_size`` metres when given), ``odometry``, ``outputs`` and
+    ``node``."""
     config = presets.preset(preset)
-    if voxel_size is not None:
+    if model is not None:
+        try:
+            config = presets.with_model(config, model, voxel_size)
+        except CheckpointError as error:
+            raise ParameterError(f"parameter 'model': {error}") from None
+    elif voxel_size is not None:
         config = presets.with_voxel_size(config, voxel_size)
     sections = {name: getattr(config, name) for name in REGISTRATION_SECTIONS}
     return {**sections, "odometry": OdometryConfig(), "outputs": OutputOptions(), "node": NodeOptions(),
@@ -355,7 +364,9 @@ def node_parameters(preset: str, values: Mapping[str, Any]) -> NodeParameters:
     voxel_size = None
     if "voxel_size" in values:
         voxel_size = check_value(PARAMETERS["voxel_size"], values["voxel_size"], 1.0)
-    sections = default_sections(preset, voxel_size)
+    model = check_value(PARAMETERS["model"], values["model"], "") if "model" in values else None
+    learned = values.get("descriptor", presets.preset(preset).descriptor.name) == "dbenet"
+    sections = default_sections(preset, voxel_size, model if learned else None)
     defaults, voxel_size = _values_of(sections), sections["voxel"].voxel_size
     changes: dict[str, dict[str, Any]] = {}
     for name, value in values.items():

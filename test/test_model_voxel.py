@@ -83,3 +83,15 @@ def test_unreadable_model_metadata_and_a_non_boolean_rescale_are_refused(tmp_pat
         model_config(tmp_path / "absent")
     with pytest.raises(ConfigError, match="descriptor.rescale must be true or false"):
         DescriptorConfig(rescale="yes")
+
+
+def test_the_node_parameter_model_brings_its_voxel_and_rescale_lets_another_through(checkpoint):
+    from dbenet_ros.params import ParameterError, node_parameters
+
+    assert node_parameters("outdoor", {"model": checkpoint}).registration.voxel_size == MODEL_VOXEL
+    given = node_parameters("outdoor", {"model": checkpoint, "voxel_size": 0.2, "rescale": True}).registration
+    assert given.voxel_size == 0.2 and given.descriptor.rescale
+    fpfh = node_parameters("outdoor", {"model": "/no/such/model", "descriptor": "fpfh"}).registration
+    assert fpfh.voxel_size == preset("outdoor").voxel_size, "FPFH reads no model"
+    with pytest.raises(ParameterError, match="parameter 'model'.*not found"):
+        node_parameters("outdoor", {"model": "/no/such/model"})

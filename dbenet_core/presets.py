@@ -18,7 +18,6 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from dbenet_core.checkpoints import model_config
 from dbenet_core.config import (ConfigError, DescriptorConfig, GateConfig, MatchConfig, RansacConfig, RefineConfig,
                                 RegistrationConfig, VoxelConfig)
 
@@ -31,7 +30,7 @@ def indoor() -> RegistrationConfig:
     3DMatch pairs (docs/PRESETS.md).
     """
     return RegistrationConfig(
-        voxel=VoxelConfig(voxel_size=model_config("indoor").voxel_size),
+        voxel=VoxelConfig(voxel_size=model_voxel("indoor")),
         descriptor=DescriptorConfig(model="indoor", viewpoint="estimate"),
         match=MatchConfig(num_keypoints=10_000),
         ransac=RansacConfig(distance_factor=1.5, ransac_n=3),
@@ -41,7 +40,7 @@ def indoor() -> RegistrationConfig:
 def outdoor() -> RegistrationConfig:
     """Preset for KITTI-like LiDAR scans (the outdoor model's voxel)."""
     return RegistrationConfig(
-        voxel=VoxelConfig(voxel_size=model_config("outdoor").voxel_size, min_range=2.0, max_range=80.0),
+        voxel=VoxelConfig(voxel_size=model_voxel("outdoor"), min_range=2.0, max_range=80.0),
         descriptor=DescriptorConfig(model="outdoor"),
         ransac=RansacConfig(distance_factor=1.0, ransac_n=4),
         refine=RefineConfig(method="point_to_plane"),
@@ -50,6 +49,15 @@ def outdoor() -> RegistrationConfig:
 
 
 PRESETS = {"indoor": indoor, "outdoor": outdoor}
+
+
+def model_voxel(model: str) -> float:
+    """Metres: the voxel size ``model`` (a shipped name or a checkpoint path) was trained at, from its
+    JSON. Imported here, not at the top: the checkpoints bring torch, which a command line that only
+    lists the presets does not need."""
+    from dbenet_core.checkpoints import model_config
+
+    return model_config(model).voxel_size
 
 
 def preset(name: str) -> RegistrationConfig:
@@ -123,4 +131,4 @@ def with_model(config: RegistrationConfig, model: str, voxel_size: float | None 
     descriptor refuses unless ``descriptor.rescale``). CheckpointError when the model's metadata
     cannot be read."""
     config = config.replace(descriptor=dataclasses.replace(config.descriptor, model=str(model)))
-    return with_voxel_size(config, model_config(model).voxel_size if voxel_size is None else voxel_size)
+    return with_voxel_size(config, model_voxel(model) if voxel_size is None else voxel_size)

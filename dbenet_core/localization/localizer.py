@@ -84,8 +84,10 @@ class Localizer:
         self._check_features: Features | None = None
 
     def close(self) -> None:
-        """Stop the check's worker (waits for a check in flight)."""
+        """Stop the check's worker (waits for a check in flight, whose outcome the next scan
+        takes); later checks run in line."""
         self._runner.shutdown(wait=True)
+        self._runner = check_runner(False, "localize-check")
 
     def step(self, points: np.ndarray, stamp_s: float | None, initial_pose: np.ndarray | None = None) -> LocalizeStep:
         """Localise ``[N, 3]`` points (metres, sensor frame) stamped ``stamp_s``; ``initial_pose``

@@ -58,7 +58,8 @@ class MapTrack:
 
 class MapTracker:
     """Tracking in the map from the last accepted pose (``odometry``: voxels, ICP, health checks,
-    jump gate), never further than ``jump_limits`` (m, deg) from the prior and with ``min_overlap``
+    jump gate), never further than ``jump_limits`` (m, deg) from both the prior and the last pose
+    (a handheld sensor's turn often stops or reverses between scans), with ``min_overlap``
     = (fraction, distance m) of :data:`OVERLAP_SAMPLE` scan points near the map; :meth:`restart`
     at a fix, :meth:`track` a scan, :meth:`accept` its pose; :meth:`align` a scan from a guess."""
 
@@ -96,10 +97,11 @@ class MapTracker:
         tracked = track_scan(self.tracker, prepared, self.pose, prior_pose, self.motion.jump_gate(prior.periods),
                              tolerance, poor_guess or prior.gap is not None)
         reason = tracked.result.reason
-        if reason is None and self.moving and not within(invert_transform(prior_pose) @ tracked.result.pose, self.jump_limits):
+        if reason is None and self.moving and not any(within(invert_transform(reference) @ tracked.result.pose,
+                                                             self.jump_limits) for reference in (prior_pose, self.pose)):
             rotation_deg, translation = motion_magnitude(invert_transform(prior_pose) @ tracked.result.pose)
-            reason = (f"tracking jump: {translation:.2f} m / {rotation_deg:.1f} deg from the prior > "
-                      f"{self.jump_limits[0]:g} m / {self.jump_limits[1]:g} deg")
+            reason = (f"tracking jump: {translation:.2f} m / {rotation_deg:.1f} deg from the prior (and beyond the limit "
+                      f"from the last pose) > {self.jump_limits[0]:g} m / {self.jump_limits[1]:g} deg")
         if reason is None:
             overlap = self.overlap(prepared, tracked.result.pose)
             if overlap < self.min_overlap[0]:

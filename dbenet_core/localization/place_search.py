@@ -81,6 +81,18 @@ def occupancy(points: np.ndarray, radius: float) -> np.ndarray:
     return grid
 
 
+def voxel_centres(points: np.ndarray, voxel: float, radius: float) -> np.ndarray:
+    """The centres [M, 3] of the ``voxel``-m voxels that hold ``points`` [N, 3] (metres) within
+    ``radius`` m of the z axis."""
+    points = np.asarray(points, dtype=np.float64)
+    points = points[np.einsum("ij,ij->i", points[:, :2], points[:, :2]) < radius**2]
+    cells = np.floor(points / voxel).astype(np.int64)
+    low = cells.min(axis=0) if len(cells) else np.zeros(3, dtype=np.int64)
+    span = cells.max(axis=0) - low + 1 if len(cells) else np.ones(3, dtype=np.int64)
+    keys = np.unique(np.ravel_multi_index((cells - low).T, span))
+    return (np.stack(np.unravel_index(keys, span), axis=1) + low) * voxel + voxel / 2
+
+
 def _yaw(angle: float) -> np.ndarray:
     cosine, sine = np.cos(angle), np.sin(angle)
     return np.array([[cosine, -sine, 0.0], [sine, cosine, 0.0], [0.0, 0.0, 1.0]])
@@ -92,22 +104,22 @@ class PlaceIndex:
     def __init__(self, prior_map: PriorMap, submaps: list[Submap]) -> None:
         self.submaps = submaps
         self.spectra = np.stack([scipy.fft.rfft2(occupancy(submap.points(prior_map), min(submap.radius, SUBMAP_RADIUS)),
-                                                 axes=(0, 1)) for submap in submaps])
+                                                 axes=(0, 1))[..., None] for submap in submaps])  # [S, X, Y, Z, 1]
         self.yaws = np.radians(np.arange(0.0, 360.0, YAW_STEP_DEG))
 
     def search(self, points: np.ndarray) -> list[PlaceMatch]:
         """The :data:`PEAKS` strongest alignments of the scan ``points`` [N, 3] (sensor frame,
         metres) with every submap, the highest score first (ties by submap index): a submap's
         first is its rank."""
-        points = np.asarray(points, dtype=np.float64)
-        points = np.unique(np.floor(points / SCAN_VOXEL), axis=0) * SCAN_VOXEL + SCAN_VOXEL / 2
+        points = voxel_centres(points, SCAN_VOXEL, SCAN_RADIUS)
         grids = [occupancy(points @ _yaw(yaw).T, SCAN_RADIUS) for yaw in self.yaws]
         counts = np.array([max(float(grid.sum()), 1.0) for grid in grids])
-        scan_spectra = np.conj(scipy.fft.rfft2(np.stack(grids), axes=(1, 2)))
+        # [X, Y, yaws, Z]: the sum over the height bins of each product is one batched matrix product
+        scan_spectra = np.ascontiguousarray(np.conj(scipy.fft.rfft2(np.stack(grids), axes=(1, 2))).transpose(1, 2, 0, 3))
         matches = []
         for submap, spectrum in zip(self.submaps, self.spectra):
-            overlap = scipy.fft.irfft2((spectrum[None] * scan_spectra).sum(axis=3), s=(GRID, GRID),
-                                       axes=(1, 2)) / counts[:, None, None]
+            product = np.matmul(scan_spectra, spectrum)[..., 0].transpose(2, 0, 1)
+            overlap = scipy.fft.irfft2(product, s=(GRID, GRID), axes=(1, 2)) / counts[:, None, None]
             for yaw, shift, score in _peaks(overlap):
                 guess = make_transform(_yaw(self.yaws[yaw]), [*(shift * CELL), 0.0])
                 matches.append(PlaceMatch(submap.index, score, submap.pose @ guess))

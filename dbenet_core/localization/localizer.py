@@ -95,7 +95,7 @@ class Localizer:
         on an unusable cloud, or one not in metres (the state is unchanged)."""
         started = time.perf_counter()
         points = validate_points(points, "scan")
-        median_range = float(np.median(np.linalg.norm(points, axis=1)))
+        median_range = float(np.median(np.linalg.norm(points[::max(1, len(points) // 1000)], axis=1)))
         if median_range > MAX_RANGE_FACTOR * self.config.voxel.max_range:
             raise RegistrationError(f"scan: its points lie a median {median_range:.4g} from the sensor, over "
                                     f"{MAX_RANGE_FACTOR:g} x the {self.config.voxel.max_range:g} m range: not in metres "

@@ -22,7 +22,7 @@ from dbenet_core.presets import preset
 from dbenet_core.trajectory import Trajectory
 from dbenet_ros.localize_replay import replay_localize
 from dbenet_ros.replay import main as replay_main
-from street_map import build_street, fpfh_outdoor, other_street, second_pass
+from street_map import LAYOUT, build_street, fpfh_outdoor, other_street, second_pass
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -100,6 +100,31 @@ def test_a_kidnap_is_relocalised_within_three_scans_and_no_wrong_pose_is_publish
             assert translation <= FIX_LIMITS[0] and rotation <= FIX_LIMITS[1], step.notes
         else:
             assert step.state == "lost" and step.covariance is None and step.reason
+
+
+def test_a_place_repeated_elsewhere_in_the_map_is_refused_as_ambiguous(tmp_path, street) -> None:
+    """The street and an identical copy of it 500 m away in one map: the scan registers against one
+    copy, and the place search's alignment with the other, aligned by GICP, overlaps the map as
+    much: the fix is refused (no registration against the other copy is needed to see it)."""
+    from dbenet_core.io_pcd import write_pcd
+    from dbenet_core.trajectory import write_tum
+
+    drive, prior_map, _ = street
+    folder = tmp_path / "twin"
+    folder.mkdir()
+    shift = make_transform(np.eye(3), [500.0, 0.0, 0.0])
+    write_pcd(folder / "map.pcd", np.vstack([prior_map.points, prior_map.points + shift[:3, 3]]))
+    trajectory = prior_map.trajectory
+    write_tum(folder / "trajectory_tum.txt", Trajectory(
+        np.concatenate([trajectory.stamps_ns, trajectory.stamps_ns + 10**12]),
+        np.concatenate([trajectory.poses, shift @ trajectory.poses])))
+    shutil.copy(prior_map.path.parent / "map.json", folder / "map.json")
+    twin = read_map(folder)
+    described = describe_submaps(twin, fpfh_outdoor(), layout=LAYOUT)
+    scan, _ = second_pass(drive, [12])[0]
+    step = Localizer(twin, described, fpfh_outdoor()).step(scan, 100.0)
+    assert step.pose is None and step.state == "searching", step.notes
+    assert step.reason.startswith("ambiguous"), step.reason
 
 
 def test_an_asynchronous_check_is_taken_at_a_later_scan_outside_the_scans_time(street) -> None:

@@ -26,11 +26,9 @@ class LocalizeConfig:
     when the fix overlaps the map less than ``min_map_overlap``.
 
     Tracking: GICP against the whole map (prepared once); a tracked pose more than ``max_jump`` m or
-    ``max_jump_deg`` from the constant-velocity prior and from the last pose is a tracking failure
-    (the handheld Hilti walk turns up to 42 deg in its 0.5 s between scans, and the prior, which
-    carries the last turn on, overshoots when the turn stops: 15 deg from the prior alone lost
-    it 16 times in 89 scans, 30 deg from either once, 45 deg never) (not on the first scan
-    after a fix, whose motion is unknown: its health checks judge it), and so is one that leaves
+    ``max_jump_deg`` from both the constant-velocity prior and the last pose is a tracking failure
+    (the prior overshoots when a turn stops; docs/LOCALIZATION.md has the measurements behind 45 deg),
+    except on the first scan after a fix, whose motion is unknown (its health checks judge it); so is one that leaves
     less than ``min_tracking_overlap`` of its points within the refinement distance of the map
     (GICP's own fitness, at the tracking voxel, accepts a kidnapped scan laid on a similar street:
     in a street GICP converges onto a wrong alignment of the ground and walls as readily as onto

@@ -1,10 +1,20 @@
 """dbenet_core: DBENet point-cloud registration library (no ROS dependency).
 
 Heavy modules (torch, Open3D) are imported lazily, so ``import dbenet_core.config`` stays cheap.
+
+Importing the package sets ``OMP_WAIT_POLICY=PASSIVE`` for torch's OpenMP (GNU libgomp, which reads
+it when torch loads) unless ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT`` is already set: threads
+waiting at a barrier sleep instead of spinning, so the network does not fall off a cliff when
+another process holds a core (docs/benchmarks/threads.md). It has no effect when torch was imported
+before dbenet_core.
 """
 
+import os
 from importlib import import_module
 from typing import Any
+
+if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 __version__ = "0.1.0"
 

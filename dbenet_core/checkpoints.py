@@ -118,7 +118,10 @@ def read_provenance(name_or_path: str | Path) -> dict[str, Any]:
 
 def model_config(name_or_path: str | Path) -> ModelConfig:
     """The network configuration of a shipped model name or a checkpoint path (its JSON's
-    ``config``), read without loading the weights; lengths in metres."""
+    ``config``), read without loading the weights (a checkpoint path must have them beside it);
+    lengths in metres."""
+    if str(name_or_path) not in SHIPPED_MODELS:
+        model_files(name_or_path)  # a missing checkpoint is named by its weights, as load_model names it
     try:
         return ModelConfig.from_dict(_metadata_of(name_or_path)["config"])
     except (ModelConfigError, KeyError, TypeError) as error:

@@ -25,7 +25,7 @@ from dbenet_core.config import ConfigError, DescriptorName, RegistrationConfig
 from dbenet_core.errors import EXIT_BAD_INPUT, EXIT_REJECTED, InputError, report_input_error
 from dbenet_core.evaluation.metrics import PAIR_MAX_ROTATION_DEG, PAIR_MAX_TRANSLATION
 from dbenet_core.localization import DEFAULT_MAP_VOXEL
-from dbenet_core.presets import PRESETS, PresetChoice, choose_preset, preset, with_voxel_size
+from dbenet_core.presets import PRESETS, PresetChoice, choose_preset, preset, with_model, with_voxel_size
 
 if TYPE_CHECKING:
     from dbenet_core.evaluation.benchmarks import BenchmarkReport
@@ -163,7 +163,11 @@ def _add_pipeline_arguments(parser: argparse.ArgumentParser, default_preset: str
     parser.add_argument("--fpfh-weight", type=float,
                         help="share of FPFH in the dbenet descriptor, in [0, 1) (default: the model's own, from its JSON; "
                              "0: the network alone)")
-    parser.add_argument("--voxel", type=_positive_float, help="voxel size in metres (default: the preset's)")
+    parser.add_argument("--voxel", type=_positive_float,
+                        help="voxel size in metres (default: the preset's, or with --model that model's)")
+    parser.add_argument("--rescale", action="store_true",
+                        help="let the dbenet descriptor run at a --voxel other than its model's (the cloud is scaled "
+                             "by model voxel / voxel); without it the mismatch is refused")
     parser.add_argument("--keypoints", type=int, help="random keypoints per cloud for matching (default: the preset's; 0: all)")
     parser.add_argument("--refine", action="store_true", help="refine with point-to-plane ICP (default: the preset's)")
     parser.add_argument("--seed", type=int, help="seed of keypoint sampling and RANSAC (default: the preset's)")
@@ -196,10 +200,12 @@ def config_from_args(args: argparse.Namespace, choice: PresetChoice | None = Non
     if args.preset == "auto" and choice is None:
         raise ConfigError("--preset auto is chosen from the clouds: pass their PresetChoice")
     config = preset(choice.name if args.preset == "auto" else args.preset)
-    if args.voxel is not None:
+    if args.model is not None and (args.descriptor or config.descriptor.name) == "dbenet":
+        config = with_model(config, args.model, args.voxel)  # at the model's voxel unless --voxel
+    elif args.voxel is not None:
         config = with_voxel_size(config, args.voxel)
     descriptor = _given(("name", args.descriptor), ("model", args.model), ("device", args.device),
-                        ("fpfh_weight", args.fpfh_weight))
+                        ("fpfh_weight", args.fpfh_weight), ("rescale", args.rescale or None))
     match = _given(("seed", args.seed))
     if args.keypoints is not None:
         match["num_keypoints"] = args.keypoints or None  # 0: every keypoint

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -95,3 +96,17 @@ def test_the_node_parameter_model_brings_its_voxel_and_rescale_lets_another_thro
     assert fpfh.voxel_size == preset("outdoor").voxel_size, "FPFH reads no model"
     with pytest.raises(ParameterError, match="parameter 'model'.*not found"):
         node_parameters("outdoor", {"model": "/no/such/model"})
+
+
+def test_the_command_line_model_brings_its_voxel_and_a_mismatch_exits_2_without_rescale(checkpoint, tmp_path, capsys):
+    from dbenet_core.cli import build_parser, config_from_args, main
+
+    def config_of(*options: str):
+        return config_from_args(build_parser().parse_args(["register", "a.ply", "b.ply", "--preset", "outdoor", *options]))
+
+    assert config_of("--model", checkpoint).voxel_size == MODEL_VOXEL
+    assert config_of("--model", checkpoint, "--voxel", "0.2", "--rescale").descriptor.rescale
+    cloud = tmp_path / "cloud.npy"
+    np.save(cloud, synthetic_terrain(count=3000))
+    assert main(["register", str(cloud), str(cloud), "--preset", "outdoor", "--model", checkpoint, "--voxel", "0.2"]) == 2
+    assert "trained at 0.1 m voxels" in capsys.readouterr().err

@@ -282,8 +282,12 @@ def test_qos_auto_follows_a_best_effort_publisher(context, drive, use_sim_time) 
         subscription = node._inputs[0]
         assert wait_until(lambda: subscription.reliability == ReliabilityPolicy.BEST_EFFORT, 10.0)
         assert wait_until(lambda: probe.publishers["points"].get_subscription_count() > 0, 10.0)
-        probe.publish("points", drive.scans[0], START_NS)
-        assert probe.wait_status(START_NS) is not None
+
+        def delivered() -> bool:  # best effort: a sample that loses a fragment is dropped, so send until one arrives
+            probe.publish("points", drive.scans[0], START_NS)
+            return wait_until(lambda: probe.status_for(START_NS) is not None, 2.0)
+
+        assert wait_until(delivered, WAIT_S), f"no diagnostics for {START_NS}"
 
 
 def test_a_reliable_subscription_does_not_match_a_best_effort_publisher(context) -> None:

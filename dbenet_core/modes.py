@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from dbenet_core.config import RegistrationConfig
 from dbenet_core.estimation import Fit, fit_pose, refine_each, residuals, root_mean_square
 from dbenet_core.geometry import make_transform, transform_points
-from dbenet_core.pointcloud import random_sample_indices
+from dbenet_core.pointcloud import overlap_fraction, random_sample_indices
 from dbenet_core.ransac import SECOND_MODE_SEPARATION, RansacEstimate, second_mode
 
 ALIAS_SAMPLE = 1000
@@ -99,7 +99,7 @@ def strongest_mode(fit: Fit, source_points: np.ndarray, target_points: np.ndarra
         guesses += alias_poses(fit, source_points, target_points, config)
         guesses = refine_each(sample, target_points, guesses, config) if guesses else []
     poses = [fit.transformation] + guesses
-    overlaps = [_overlap(tree, transform_points(sample, candidate), distance) for candidate in poses]
+    overlaps = [overlap_fraction(tree, transform_points(sample, candidate), distance) for candidate in poses]
     best = int(np.argmax(overlaps))
     separation = SECOND_MODE_SEPARATION * config.ransac_distance
     rivals = [overlap for candidate, overlap in zip(poses, overlaps)
@@ -109,7 +109,3 @@ def strongest_mode(fit: Fit, source_points: np.ndarray, target_points: np.ndarra
         return fit, ambiguity
     return fit_pose(source_points, target_points, source_matched, target_matched, [poses[best]], config), ambiguity
 
-
-def _overlap(tree: cKDTree, points: np.ndarray, distance: float) -> float:
-    """Fraction of ``points`` within ``distance`` (m) of a point of ``tree``."""
-    return float(np.mean(tree.query(points, distance_upper_bound=distance)[0] <= distance))

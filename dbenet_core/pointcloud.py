@@ -24,6 +24,15 @@ def random_sample_indices(num_points: int, max_count: int | None, seed: int = 0)
     return np.sort(np.random.default_rng(seed).choice(num_points, size=max_count, replace=False))
 
 
+def overlap_fraction(tree, points: np.ndarray, distance: float) -> float:
+    """Fraction of ``points`` [N, 3] within ``distance`` metres of a point of ``tree`` (a
+    ``scipy.spatial.cKDTree`` of the other cloud, same frame); 0 for no points."""
+    if len(points) == 0:
+        return 0.0
+    found, _ = tree.query(points, distance_upper_bound=distance)
+    return float(np.mean(np.isfinite(found)))
+
+
 def to_open3d(points: np.ndarray):
     """An ``open3d.geometry.PointCloud`` holding ``[N, 3]`` points (copied to float64)."""
     import open3d as o3d

@@ -31,6 +31,7 @@ from dbenet_core.localization.localize_config import LocalizeConfig
 from dbenet_core.localization.map_files import PriorMap
 from dbenet_core.localization.place_search import PlaceIndex, PlaceMatch
 from dbenet_core.localization.submaps import Submap
+from dbenet_core.pointcloud import overlap_fraction
 from dbenet_core.registration import RegistrationResult, register_features
 
 
@@ -68,9 +69,7 @@ class GlobalFix:
 
 def map_overlap(prior_map: PriorMap, keypoints: np.ndarray, pose: np.ndarray, distance: float) -> float:
     """Fraction of ``keypoints`` [M, 3] (sensor frame) within ``distance`` m of a map point at ``pose``."""
-    moved = transform_points(np.asarray(keypoints, dtype=np.float64), pose)
-    found, _ = prior_map.tree.query(moved, distance_upper_bound=distance)
-    return float(np.mean(np.isfinite(found))) if len(moved) else 0.0
+    return overlap_fraction(prior_map.tree, transform_points(np.asarray(keypoints, dtype=np.float64), pose), distance)
 
 
 def fix_covariance(covariance: np.ndarray, sigma: float, sigma_deg: float) -> np.ndarray:

@@ -129,7 +129,7 @@ class Localizer:
             notes.append(f"lost: {lost}")
         features = features or self._describe(points, timings)
         fix = global_fix(features, points, self.places, self.submaps, self.prior_map,
-                         lambda guess: self.tracker.align(points, guess), self.config, self.localize)
+                         self.tracker.aligner(points), self.config, self.localize)
         timings.update(fix.timings)
         if fix.pose is None:
             self.state = "lost" if self.state == "localised" else self.state  # a refused initial pose

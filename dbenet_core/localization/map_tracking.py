@@ -8,6 +8,7 @@ Frames: poses T_map_sensor; the target's points in the map frame; metres, second
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +62,7 @@ class MapTracker:
     jump gate), never further than ``jump_limits`` (m, deg) from both the prior and the last pose
     (a handheld sensor's turn often stops or reverses between scans), with ``min_overlap``
     = (fraction, distance m) of :data:`OVERLAP_SAMPLE` scan points near the map; :meth:`restart`
-    at a fix, :meth:`track` a scan, :meth:`accept` its pose; :meth:`align` a scan from a guess."""
+    at a fix, :meth:`track` a scan, :meth:`accept` its pose; :meth:`aligner` aligns a scan from guesses."""
 
     def __init__(self, prior_map: PriorMap, odometry: OdometryConfig, jump_limits: tuple[float, float],
                  min_overlap: tuple[float, float], min_range: float, max_range: float) -> None:
@@ -114,15 +115,19 @@ class MapTracker:
         sample = points[random_sample_indices(len(points), OVERLAP_SAMPLE, 0)]
         return map_overlap(self.map.prior_map, sample, pose, self.min_overlap[1])
 
-    def align(self, points: np.ndarray, guess: np.ndarray) -> np.ndarray | None:
-        """GICP of ``points`` [N, 3] (sensor frame) onto the map from ``guess`` (T_map_sensor, a
-        poor one: the first pass reaches far), leaving the tracking state alone: the pose, or None
-        when GICP fails its health checks or no point is in range."""
+    def aligner(self, points: np.ndarray) -> Callable[[np.ndarray], np.ndarray | None]:
+        """GICP of ``points`` [N, 3] (sensor frame, range-cropped once) onto the map from a guess
+        (T_map_sensor, a poor one: the first pass reaches far), leaving the tracking state alone:
+        the pose, or None when GICP fails its health checks or no point is in range."""
         prepared = self.tracker.prepare(points, None, np.eye(4))
-        if len(prepared) == 0:
-            return None
-        result = self.tracker.track(prepared, np.asarray(guess, dtype=np.float64), poor_guess=True)
-        return None if result.reason is not None else result.pose
+
+        def align(guess: np.ndarray) -> np.ndarray | None:
+            if len(prepared) == 0:
+                return None
+            result = self.tracker.track(prepared, np.asarray(guess, dtype=np.float64), poor_guess=True)
+            return None if result.reason is not None else result.pose
+
+        return align
 
     def accept(self, track: MapTrack, stamp_s: float | None, velocity: bool = True) -> None:
         """Take the tracked pose; with ``velocity`` its motion becomes the constant-velocity model."""

@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from dbenet_core.geometry import invert_transform, transform_points
+from dbenet_core.pointcloud import overlap_fraction
 from dbenet_core.synthetic.errors import SyntheticError
 from dbenet_core.synthetic.kinect import KinectNoise
 from dbenet_core.synthetic.meshes import SceneMesh
@@ -237,5 +238,4 @@ def overlap_ratio(points_a: np.ndarray, points_b: np.ndarray, T_b_to_a: np.ndarr
         raise SyntheticError(f"radius must be positive, got {radius}")
     if len(a) == 0 or len(b) == 0:
         return 0.0
-    distances, _ = cKDTree(a).query(transform_points(b, T), distance_upper_bound=radius)
-    return float(np.mean(np.isfinite(distances)))
+    return overlap_fraction(cKDTree(a), transform_points(b, T), radius)
